@@ -1,0 +1,502 @@
+"""The data contract: reading, validating and atomically writing flowtrack's tables.
+
+Every table is CSV, or Parquet when its name ends in ``.parquet`` (needs the ``[parquet]``
+extra). Extra columns are kept and ignored. Units are in the column names: metres (``_m``),
+seconds (``t``, ``t_on``, ...), metres per second (``_mps``), nanotesla (``_nT``).
+
+Times are float seconds in any epoch, or ISO-8601 strings; ISO times are read as seconds
+since 1970-01-01 UTC (a time without a zone is taken as UTC) and written back as seconds.
+
+Every reader validates what it reads and raises :class:`ContractError`, which names the file,
+the 1-based data row (the header is not counted) and the column. Writers go through a
+temporary file in the destination folder and a rename, so a failed run never leaves a
+half-written table nor replaces a good one.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from flowtrack.layout import assign_lines
+
+TRUTH_KINDS = ("vehicle", "false", "split", "merged", "far_lane")
+
+
+class ContractError(ValueError):
+    """A table breaks the data contract.
+
+    Attributes ``file``, ``row`` (1-based data row, or ``None`` for the header or the whole
+    file) and ``column`` (or ``None``) locate the problem.
+    """
+
+    def __init__(self, file, message: str, row: int | None = None, column: str | None = None):
+        self.file = str(file)
+        self.row = row
+        self.column = column
+        self.message = message
+        where = [Path(self.file).name if self.file else "<table>"]
+        where.append(f"row {row}" if row is not None else "header" if column else "")
+        if column is not None:
+            where.append(f"column {column}")
+        super().__init__(", ".join(w for w in where if w) + f": {message}")
+
+
+# --------------------------------------------------------------------------- column parsing
+
+
+def _fail_first(mask: np.ndarray, file, column: str, describe: Callable[[int], str]) -> None:
+    """Raise for the first row where ``mask`` holds."""
+    bad = np.flatnonzero(mask)
+    if bad.size:
+        i = int(bad[0])
+        more = f" ({bad.size - 1} more rows like it)" if bad.size > 1 else ""
+        raise ContractError(file, describe(i) + more, row=i + 1, column=column)
+
+
+def _raw(series: pd.Series, i: int) -> str:
+    return repr(series.iloc[i])
+
+
+def _floats(df: pd.DataFrame, column: str, file) -> np.ndarray:
+    s = df[column]
+    if pd.api.types.is_numeric_dtype(s) and not pd.api.types.is_bool_dtype(s):
+        values = s.to_numpy(dtype=float, na_value=np.nan)
+    else:
+        values = pd.to_numeric(s, errors="coerce").to_numpy(dtype=float, na_value=np.nan)
+        unparsed = np.isnan(values) & ~_blank(s)
+        _fail_first(unparsed, file, column, lambda i: f"not a number: {_raw(s, i)}")
+    _fail_first(np.isnan(values), file, column, lambda i: "missing value (empty or NaN)")
+    _fail_first(~np.isfinite(values), file, column, lambda i: f"not finite: {values[i]}")
+    return values
+
+
+def _blank(s: pd.Series) -> np.ndarray:
+    text = s.astype("string").str.strip()
+    return (s.isna() | (text == "") | text.str.lower().isin(["nan", "na", "n/a", "null"])).to_numpy(
+        dtype=bool, na_value=True
+    )
+
+
+def _ints(df: pd.DataFrame, column: str, file) -> np.ndarray:
+    values = _floats(df, column, file)
+    _fail_first(values != np.round(values), file, column, lambda i: f"not an integer: {values[i]}")
+    return values.astype(np.int64)
+
+
+def _times(df: pd.DataFrame, column: str, file) -> np.ndarray:
+    """Float seconds; ISO-8601 strings become seconds since the Unix epoch (UTC)."""
+    s = df[column]
+    if pd.api.types.is_numeric_dtype(s) and not pd.api.types.is_bool_dtype(s):
+        return _floats(df, column, file)
+    numeric = pd.to_numeric(s, errors="coerce")
+    stamps = pd.to_datetime(s, errors="coerce", utc=True, format="ISO8601")
+    if stamps.notna().sum() > numeric.notna().sum():
+        bad = stamps.isna().to_numpy()
+        _fail_first(bad & _blank(s), file, column, lambda i: "missing value (empty or NaN)")
+        _fail_first(bad, file, column, lambda i: f"not an ISO-8601 time: {_raw(s, i)}")
+        epoch = pd.Timestamp(0, tz="UTC")
+        return ((stamps - epoch) / pd.Timedelta(seconds=1)).to_numpy(dtype=float)
+    return _floats(df, column, file)
+
+
+def _ids(df: pd.DataFrame, column: str, file, *, allow_empty: bool = False) -> np.ndarray:
+    values = df[column].astype("string").fillna("").str.strip().to_numpy(dtype=object)
+    if not allow_empty:
+        _fail_first(values == "", file, column, lambda i: "empty id")
+    return values
+
+
+def _unique(values: np.ndarray, file, column: str) -> None:
+    dup = pd.Index(values).duplicated()
+    _fail_first(
+        dup,
+        file,
+        column,
+        lambda i: (
+            f"duplicate {column} {values[i]!r} "
+            f"(first at row {int(np.flatnonzero(values == values[i])[0]) + 1})"
+        ),
+    )
+
+
+# --------------------------------------------------------------------------- file reading
+
+
+def _read_frame(path, id_columns: tuple[str, ...]) -> pd.DataFrame:
+    path = Path(path)
+    if not path.exists():
+        raise ContractError(path, "file not found")
+    if path.suffix == ".parquet":
+        try:
+            df = pd.read_parquet(path)
+        except ImportError as exc:
+            raise ContractError(
+                path, "reading Parquet needs the [parquet] extra (pyarrow)"
+            ) from exc
+        except Exception as exc:  # pyarrow raises many types for a damaged file
+            raise ContractError(path, f"not a readable Parquet file ({exc})") from exc
+        if df.shape[1] == 0:
+            raise ContractError(path, "empty file: no columns")
+        return df.reset_index(drop=True)
+    if path.stat().st_size == 0 or not path.read_bytes()[:4096].strip():
+        raise ContractError(path, "empty file: no header and no rows")
+    try:
+        return pd.read_csv(
+            path,
+            dtype={c: str for c in id_columns},
+            keep_default_na=False,
+            na_values=["", "NaN", "nan", "NA"],
+            skipinitialspace=True,
+        )
+    except pd.errors.ParserError as exc:
+        match = re.search(r"line (\d+)", str(exc))
+        row = int(match.group(1)) - 1 if match else None
+        raise ContractError(path, f"malformed CSV ({exc})".replace("\n", " "), row=row) from exc
+    except (UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
+        raise ContractError(path, f"not a readable CSV file ({exc})") from exc
+
+
+def _require(df: pd.DataFrame, columns: tuple[str, ...], file) -> None:
+    for column in columns:
+        if column not in df.columns:
+            found = ", ".join(map(str, df.columns)) or "none"
+            raise ContractError(file, f"missing column (found: {found})", column=column)
+
+
+def read_sensors(path) -> pd.DataFrame:
+    """Read and validate a sensor layout (``sensors.csv``).
+
+    Returns a frame with ``sensor_id`` (str), ``x_m``, ``y_m`` (metres) and ``line`` (int,
+    0 = rightmost lane line; derived from ``y_m`` when the file has no ``line`` column), plus
+    any extra columns. Rejects duplicate ids, fewer than two lane lines, and lines with
+    fewer than two sensors.
+    """
+    df = _read_frame(path, ("sensor_id",))
+    _require(df, ("sensor_id", "x_m", "y_m"), path)
+    out = df.copy()
+    out["sensor_id"] = _ids(df, "sensor_id", path)
+    _unique(out["sensor_id"].to_numpy(), path, "sensor_id")
+    out["x_m"] = _floats(df, "x_m", path)
+    out["y_m"] = _floats(df, "y_m", path)
+    if "line" in df.columns:
+        line = _ints(df, "line", path)
+        _fail_first(line < 0, path, "line", lambda i: f"negative line {line[i]}")
+        missing = np.setdiff1d(np.arange(line.max() + 1), line)
+        if missing.size:
+            raise ContractError(
+                path,
+                f"lines must be numbered 0..n-1; no sensor on line {missing[0]}",
+                column="line",
+            )
+    else:
+        line = assign_lines(out["y_m"].to_numpy())
+    out["line"] = line.astype(np.int32)
+    if out.empty:
+        raise ContractError(path, "no sensors")
+    counts = np.bincount(line)
+    if counts.size < 2:
+        raise ContractError(
+            path, "only one lane line: sensors must be on both sides of each lane", column="y_m"
+        )
+    thin = np.flatnonzero(counts < 2)
+    if thin.size:
+        j = int(thin[0])
+        row = int(np.flatnonzero(line == j)[0]) + 1
+        raise ContractError(
+            path,
+            f"lane line {j} has {counts[j]} sensor; at least 2 are needed",
+            row=row,
+            column="y_m",
+        )
+    return out
+
+
+def read_detections(path, sensors: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Read and validate detections (``detections.csv``).
+
+    Returns ``det_id``, ``sensor_id`` (str), ``t_on``, ``t_off`` (seconds), ``strength_nT``
+    (≥ 0) and ``side`` (int in {−1, 0, +1}), plus any extra columns. When ``sensors`` is given,
+    every ``sensor_id`` must be in it. A file with a header and no rows is valid (no traffic).
+    """
+    df = _read_frame(path, ("det_id", "sensor_id"))
+    _require(df, ("det_id", "sensor_id", "t_on", "t_off", "strength_nT", "side"), path)
+    out = df.copy()
+    out["det_id"] = _ids(df, "det_id", path)
+    _unique(out["det_id"].to_numpy(), path, "det_id")
+    out["sensor_id"] = _ids(df, "sensor_id", path)
+    if sensors is not None:
+        known = pd.Index(sensors["sensor_id"]).get_indexer(out["sensor_id"]) >= 0
+        ids = out["sensor_id"].to_numpy()
+        _fail_first(~known, path, "sensor_id", lambda i: f"sensor {ids[i]!r} is not in the layout")
+    t_on = _times(df, "t_on", path)
+    t_off = _times(df, "t_off", path)
+    _fail_first(
+        t_off < t_on,
+        path,
+        "t_off",
+        lambda i: f"t_off ({t_off[i]}) is earlier than t_on ({t_on[i]})",
+    )
+    out["t_on"], out["t_off"] = t_on, t_off
+    strength = _floats(df, "strength_nT", path)
+    _fail_first(strength < 0, path, "strength_nT", lambda i: f"negative strength {strength[i]}")
+    out["strength_nT"] = strength
+    side = _ints(df, "side", path)
+    _fail_first(
+        ~np.isin(side, (-1, 0, 1)), path, "side", lambda i: f"side {side[i]} not in -1, 0, 1"
+    )
+    out["side"] = side.astype(np.int8)
+    return out
+
+
+def read_truth_detections(path) -> pd.DataFrame:
+    """Read ``truth_detections.csv``: ``det_id``, ``vehicle_id`` (empty if false), ``kind``."""
+    df = _read_frame(path, ("det_id", "vehicle_id", "kind"))
+    _require(df, ("det_id", "vehicle_id", "kind"), path)
+    out = df.copy()
+    out["det_id"] = _ids(df, "det_id", path)
+    _unique(out["det_id"].to_numpy(), path, "det_id")
+    vehicle = _ids(df, "vehicle_id", path, allow_empty=True)
+    kind = _ids(df, "kind", path, allow_empty=True)
+    _fail_first(
+        ~np.isin(kind, TRUTH_KINDS),
+        path,
+        "kind",
+        lambda i: f"kind {kind[i]!r} not one of {', '.join(TRUTH_KINDS)}",
+    )
+    is_false = kind == "false"
+    _fail_first(
+        is_false & (vehicle != ""),
+        path,
+        "vehicle_id",
+        lambda i: "a false detection must have an empty vehicle_id",
+    )
+    _fail_first(
+        ~is_false & (vehicle == ""),
+        path,
+        "vehicle_id",
+        lambda i: f"a {kind[i]!r} detection needs a vehicle_id",
+    )
+    out["vehicle_id"], out["kind"] = vehicle, kind
+    return out
+
+
+def read_truth_vehicles(path) -> pd.DataFrame:
+    """Read ``truth_vehicles.csv``: ``vehicle_id``, ``vtype``, ``length_m`` (metres), ``n_det``."""
+    df = _read_frame(path, ("vehicle_id", "vtype"))
+    _require(df, ("vehicle_id", "vtype", "length_m", "n_det"), path)
+    out = df.copy()
+    out["vehicle_id"] = _ids(df, "vehicle_id", path)
+    _unique(out["vehicle_id"].to_numpy(), path, "vehicle_id")
+    out["vtype"] = _ids(df, "vtype", path)
+    length = _floats(df, "length_m", path)
+    _fail_first(length <= 0, path, "length_m", lambda i: f"length must be positive: {length[i]}")
+    out["length_m"] = length
+    n_det = _ints(df, "n_det", path)
+    _fail_first(n_det < 0, path, "n_det", lambda i: f"negative count {n_det[i]}")
+    out["n_det"] = n_det
+    return out
+
+
+def read_truth_trajectories(path) -> pd.DataFrame:
+    """Read ``truth_trajectories.csv``: ``vehicle_id, t, x_m, y_m, lane, speed_mps`` (s, m, m/s)."""
+    df = _read_frame(path, ("vehicle_id",))
+    _require(df, ("vehicle_id", "t", "x_m", "y_m", "lane", "speed_mps"), path)
+    out = df.copy()
+    out["vehicle_id"] = _ids(df, "vehicle_id", path)
+    out["t"] = _times(df, "t", path)
+    out["x_m"] = _floats(df, "x_m", path)
+    out["y_m"] = _floats(df, "y_m", path)
+    out["lane"] = _ints(df, "lane", path).astype(np.int32)
+    out["speed_mps"] = _floats(df, "speed_mps", path)
+    return out
+
+
+def read_assignments(path, det_ids: np.ndarray | None = None) -> pd.DataFrame:
+    """Read ``assignments.csv``: ``det_id``, ``track_id`` (empty = judged false).
+
+    With ``det_ids`` (the detections the result should cover), unknown and missing
+    detections are errors.
+    """
+    df = _read_frame(path, ("det_id", "track_id"))
+    _require(df, ("det_id", "track_id"), path)
+    out = df.copy()
+    out["det_id"] = _ids(df, "det_id", path)
+    _unique(out["det_id"].to_numpy(), path, "det_id")
+    out["track_id"] = _ids(df, "track_id", path, allow_empty=True)
+    if det_ids is not None:
+        ids = out["det_id"].to_numpy()
+        known = pd.Index(det_ids).get_indexer(ids) >= 0
+        _fail_first(~known, path, "det_id", lambda i: f"detection {ids[i]!r} is not in the input")
+        if len(ids) != len(det_ids):
+            absent = np.asarray(det_ids)[pd.Index(ids).get_indexer(det_ids) < 0]
+            raise ContractError(
+                path,
+                f"{absent.size} input detections have no row, e.g. "
+                f"{absent[0]!r}; write one row per detection",
+                column="det_id",
+            )
+    return out
+
+
+def read_tracks(path) -> pd.DataFrame:
+    """Read ``tracks.csv`` (one row per track; see :data:`RESULT_COLUMNS`)."""
+    df = _read_frame(path, ("track_id",))
+    _require(df, RESULT_COLUMNS["tracks"], path)
+    out = df.copy()
+    out["track_id"] = _ids(df, "track_id", path)
+    _unique(out["track_id"].to_numpy(), path, "track_id")
+    for c in ("t_start", "t_end"):
+        out[c] = _times(df, c, path)
+    for c in ("x_start_m", "x_end_m", "mean_speed_mps"):
+        out[c] = _floats(df, c, path)
+    for c in ("n_detections", "lane_changes"):
+        out[c] = _ints(df, c, path)
+    return out
+
+
+def read_trajectories(path) -> pd.DataFrame:
+    """Read ``trajectories.csv``: ``track_id, t`` (s), ``x_m`` (m), ``lane``, ``speed_mps``."""
+    df = _read_frame(path, ("track_id",))
+    _require(df, RESULT_COLUMNS["trajectories"], path)
+    out = df.copy()
+    out["track_id"] = _ids(df, "track_id", path)
+    out["t"] = _times(df, "t", path)
+    out["x_m"] = _floats(df, "x_m", path)
+    out["lane"] = _ints(df, "lane", path).astype(np.int32)
+    out["speed_mps"] = _floats(df, "speed_mps", path)
+    return out
+
+
+# --------------------------------------------------------------------------- cases and results
+
+
+def find_table(folder, stem: str, *, required: bool = True) -> Path | None:
+    """``folder/stem.csv`` or ``folder/stem.parquet``, whichever exists (CSV first)."""
+    for suffix in (".csv", ".parquet"):
+        candidate = Path(folder) / f"{stem}{suffix}"
+        if candidate.exists():
+            return candidate
+    if required:
+        raise ContractError(Path(folder) / f"{stem}.csv", "file not found (nor .parquet)")
+    return None
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Ground truth of a case; ``trajectories`` is ``None`` when the case has none."""
+
+    detections: pd.DataFrame
+    vehicles: pd.DataFrame
+    trajectories: pd.DataFrame | None
+
+
+def read_truth(folder) -> Truth:
+    """Read the ``truth_*`` tables of a case folder."""
+    trajectories = find_table(folder, "truth_trajectories", required=False)
+    return Truth(
+        detections=read_truth_detections(find_table(folder, "truth_detections")),
+        vehicles=read_truth_vehicles(find_table(folder, "truth_vehicles")),
+        trajectories=read_truth_trajectories(trajectories) if trajectories else None,
+    )
+
+
+@dataclass(frozen=True)
+class Result:
+    """The three tables ``flowtrack solve`` writes."""
+
+    assignments: pd.DataFrame
+    tracks: pd.DataFrame
+    trajectories: pd.DataFrame
+
+
+RESULT_COLUMNS: Mapping[str, tuple[str, ...]] = {
+    "assignments": ("det_id", "track_id"),
+    "tracks": (
+        "track_id",
+        "t_start",
+        "t_end",
+        "x_start_m",
+        "x_end_m",
+        "n_detections",
+        "mean_speed_mps",
+        "lane_changes",
+    ),
+    "trajectories": ("track_id", "t", "x_m", "lane", "speed_mps"),
+}
+
+
+def read_result(folder, det_ids: np.ndarray | None = None) -> Result:
+    """Read a result folder written by :func:`write_result`.
+
+    Track ids in ``assignments`` must all be in ``tracks``.
+    """
+    assignments = read_assignments(find_table(folder, "assignments"), det_ids)
+    tracks = read_tracks(find_table(folder, "tracks"))
+    track_ids = assignments["track_id"].to_numpy()
+    unknown = (track_ids != "") & (pd.Index(tracks["track_id"]).get_indexer(track_ids) < 0)
+    _fail_first(
+        unknown,
+        find_table(folder, "assignments"),
+        "track_id",
+        lambda i: f"track {track_ids[i]!r} is not in tracks",
+    )
+    return Result(assignments, tracks, read_trajectories(find_table(folder, "trajectories")))
+
+
+def write_table(frame: pd.DataFrame, path) -> Path:
+    """Write one table atomically (CSV, or Parquet for a ``.parquet`` name)."""
+    return write_tables({path: frame})[0]
+
+
+def write_tables(tables: Mapping[object, pd.DataFrame]) -> list[Path]:
+    """Write several tables so that either all of them are replaced or none is.
+
+    Each table goes to a temporary file beside its destination; only when every one has
+    been written completely are they renamed into place.
+    """
+    staged: list[tuple[Path, Path]] = []
+    try:
+        for path, frame in tables.items():
+            path = Path(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+            os.close(fd)
+            staged.append((Path(tmp), path))
+            if path.suffix == ".parquet":
+                frame.to_parquet(tmp, index=False)
+            else:
+                with open(tmp, "w", newline="", encoding="utf-8") as fh:
+                    frame.to_csv(fh, index=False, lineterminator="\n")
+                    fh.flush()
+                    os.fsync(fh.fileno())
+    except BaseException:
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
+        raise
+    for tmp, path in staged:
+        os.replace(tmp, path)
+    return [path for _, path in staged]
+
+
+def write_result(folder, result: Result, *, suffix: str = ".csv") -> list[Path]:
+    """Write ``assignments``, ``tracks`` and ``trajectories`` into ``folder`` atomically.
+
+    The frames must carry the contract's columns (extra columns are written too).
+    """
+    tables = {}
+    for name, columns in RESULT_COLUMNS.items():
+        frame = getattr(result, name)
+        missing = [c for c in columns if c not in frame.columns]
+        if missing:
+            raise ValueError(f"result table {name} lacks columns {missing}")
+        extra = [c for c in frame.columns if c not in columns]
+        tables[Path(folder) / f"{name}{suffix}"] = frame[list(columns) + extra]
+    return write_tables(tables)
