@@ -1,0 +1,528 @@
+r"""The link likelihood shared by every tracker: how probable it is that one vehicle produced
+a detection, given what is predicted about that vehicle.
+
+Every tracker — the one-hop KM baseline and the global min-cost flow — scores a candidate
+link from a *source* (a detection, or a track's Kalman state) to a *target* detection with the
+same function, so that the methods differ only in how they optimise.
+
+Each score is a log-likelihood ratio against the alternative that the target is a false
+detection, in natural-log units:
+
+.. math::
+
+    \ell(i \to j) = \ell_\text{time} + \ell_\text{lane} + \ell_\text{occupancy}
+                    + \ell_\text{strength} + \ell_\text{detect} - \log \lambda_f
+
+- :math:`\ell_\text{time}`: the target's entry time against the predicted arrival,
+  :math:`\log \mathcal N(\Delta t;\ \mu,\ \sigma^2_\text{motion} + 2\sigma_t^2)`, the
+  :math:`2\sigma_t^2` being the clock offset and sampling quantisation of both detections.
+- :math:`\ell_\text{lane}`: the source's lane distribution moved over the hop by the
+  lane-change rate, times the probability of the target's ``side`` reading given the lane
+  it puts the vehicle in, over the chance of that reading from a false event. The best lane
+  is returned with the score, so a tracker knows the lane at the target.
+- :math:`\ell_\text{occupancy}`, :math:`\ell_\text{strength}`: log occupancy duration and
+  log field strength against their predictions, as a ratio of a narrow Gaussian (the same
+  vehicle) to a broad one of the same centre (any vehicle); positive when the signature
+  matches, negative when it clashes.
+- :math:`\ell_\text{detect} = \log(1 - p_l) + k \log p_l` for a target reached after
+  missing :math:`k` sensors, :math:`p_l` the paper's miss probability.
+- :math:`\lambda_f`: false events per sensor per second, the time density of the alternative.
+
+A track's score is its entry score, the sum of its links, and its exit score; a set of tracks
+scores the sum over tracks, every detection left out being false at no cost. The trackers
+minimise the negated sum (costs are ``-loglik``).
+
+:func:`fit_link_model` estimates every parameter from a result or from ground truth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+import pandas as pd
+
+from flowtrack.features import EFFECTIVE_LENGTH_M
+from flowtrack.layout import Layout
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+@dataclass(frozen=True)
+class LinkModel:
+    """Parameters of the link likelihood. All have defaults from ../shared/docs/sensing.md;
+    :func:`fit_link_model` estimates them from data.
+
+    Attributes
+    ----------
+    p_miss : float
+        Probability that a vehicle passes a sensor of its lane undetected (the paper's
+        :math:`p_l`). Default 0.05 (per-event detection ~90–99 %).
+    false_per_sensor_h : float
+        False events per sensor per hour. Default 1 (0.1–2, a GUESS).
+    p_side_error : float
+        Probability that ``side`` reads the wrong side. Default 0.05 (3–10 %).
+    p_side_unknown : float
+        Probability that ``side`` is 0 (unknown). Default 0.01.
+    p_far_line : float
+        Probability that a vehicle is detected by a line not bounding its lane (a heavy
+        vehicle seen from the next lane, a vehicle over a line while changing lanes).
+        Default 0.02.
+    lane_changes_per_km : float
+        Lane changes per vehicle-kilometre. Default 0.4 (0.3–0.5).
+    sigma_time_s : float
+        Timing noise of one detection, seconds: its sensor's clock offset and the sampling
+        quantisation together. Default 0.025 (offsets 1–20 ms ⊕ a 66 ms period / √12).
+    speed_cv : float
+        Relative spread of a vehicle's speed around the prior it is predicted from when no
+        track state is known (a local traffic speed). Default 0.15.
+    sigma_log_occupancy : float
+        Spread of log occupancy between two detections of one vehicle, beyond timing
+        quantisation. Default 0.08.
+    sigma_log_occupancy_any : float
+        Spread of log occupancy among vehicles at one place and time (lengths, speeds).
+        Default 0.45.
+    sigma_log_strength_same : float
+        Spread of log strength between two detections of one vehicle on the same line.
+        Default 0.15.
+    sigma_log_strength_other : float
+        The same between the two lines of a lane (the vehicle's lateral offset moves
+        strength from one line to the other). Default 0.35.
+    sigma_log_strength_any : float
+        Spread of log strength among vehicles. Default 0.7.
+    effective_length_m : float
+        Typical magnetic length (m) = occupancy × speed. Default 6.5.
+    flow_veh_per_h_lane : float
+        Vehicles per hour per lane, the density of track entries at the road's start.
+        Default 1500.
+    p_break : float
+        Probability that a track starts or ends away from the road's ends and the window's
+        edges (a vehicle lost for longer than the skip limit). Default 1e-3.
+    v_min_mps, v_max_mps : float
+        Feasible speeds, m/s (0.3–45): links implying other speeds are not considered.
+    """
+
+    p_miss: float = 0.05
+    false_per_sensor_h: float = 1.0
+    p_side_error: float = 0.05
+    p_side_unknown: float = 0.01
+    p_far_line: float = 0.02
+    lane_changes_per_km: float = 0.4
+    sigma_time_s: float = 0.025
+    speed_cv: float = 0.15
+    sigma_log_occupancy: float = 0.08
+    sigma_log_occupancy_any: float = 0.45
+    sigma_log_strength_same: float = 0.15
+    sigma_log_strength_other: float = 0.35
+    sigma_log_strength_any: float = 0.7
+    effective_length_m: float = EFFECTIVE_LENGTH_M
+    flow_veh_per_h_lane: float = 1500.0
+    p_break: float = 1e-3
+    v_min_mps: float = 0.3
+    v_max_mps: float = 45.0
+
+    def to_dict(self) -> dict[str, float]:
+        """Parameters as a plain dict (JSON-safe)."""
+        return {f.name: float(getattr(self, f.name)) for f in fields(self)}
+
+    @property
+    def log_false_density(self) -> float:
+        """log of the false-event rate per sensor per second (the alternative's density)."""
+        return float(np.log(self.false_per_sensor_h / 3600.0))
+
+
+# --------------------------------------------------------------------------- predictions
+
+
+def travel_prediction(
+    model: LinkModel, dx_m: np.ndarray, speed_mps: np.ndarray, speed_cv: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted travel time over ``dx_m`` at ``speed_mps`` and its variance (s, s²).
+
+    The relative speed spread ``speed_cv`` (default ``model.speed_cv``) becomes a travel-time
+    spread by the delta method, ``σ_t = cv · dx / v``. Speeds are floored at
+    ``model.v_min_mps``.
+    """
+    cv = model.speed_cv if speed_cv is None else speed_cv
+    v = np.maximum(np.asarray(speed_mps, dtype=float), model.v_min_mps)
+    mean = np.asarray(dx_m, dtype=float) / v
+    return mean, (cv * mean) ** 2
+
+
+def travel_time_bounds(model: LinkModel, dx_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest and largest feasible travel time (s) over ``dx_m`` metres, with timing slack.
+
+    A hop of zero length (the other line of the same cross-section) may take up to
+    ±4 timing sigmas either way.
+    """
+    dx = np.asarray(dx_m, dtype=float)
+    slack = 4.0 * np.sqrt(2.0) * model.sigma_time_s
+    return dx / model.v_max_mps - slack, dx / model.v_min_mps + slack
+
+
+# --------------------------------------------------------------------------- score terms
+
+
+def time_loglik(
+    model: LinkModel, dt_s: np.ndarray, mean_s: np.ndarray, var_s2: np.ndarray
+) -> np.ndarray:
+    """log density (1/s) of an observed time difference given a predicted mean and variance.
+
+    ``var_s2`` is the motion part; both detections' timing noise is added here.
+    """
+    var = np.asarray(var_s2, dtype=float) + 2.0 * model.sigma_time_s**2
+    z2 = (np.asarray(dt_s, dtype=float) - mean_s) ** 2 / var
+    return -0.5 * (z2 + np.log(var) + _LOG_2PI)
+
+
+def _gaussian_ratio(x, mean, var_near, var_any) -> np.ndarray:
+    d2 = (x - mean) ** 2
+    return 0.5 * (np.log(var_any / var_near) - d2 / var_near + d2 / var_any)
+
+
+def occupancy_loglik(
+    model: LinkModel,
+    occupancy_s: np.ndarray,
+    predicted_log_occupancy: np.ndarray,
+    predicted_var: np.ndarray | float = 0.0,
+) -> np.ndarray:
+    """Signature term of the occupancy duration (log ratio, same vehicle vs any vehicle).
+
+    The variance adds the model's intrinsic spread, the prediction's own variance and the
+    quantisation of the target's two time stamps, ``2 σ_t² / occupancy²`` in log units.
+    """
+    occ = np.asarray(occupancy_s, dtype=float)
+    quant = 2.0 * model.sigma_time_s**2 / occ**2
+    var = model.sigma_log_occupancy**2 + predicted_var + quant
+    var_any = model.sigma_log_occupancy_any**2 + quant
+    return _gaussian_ratio(np.log(occ), predicted_log_occupancy, var, np.maximum(var_any, var))
+
+
+def strength_loglik(
+    model: LinkModel,
+    log_strength: np.ndarray,
+    predicted_log_strength: np.ndarray,
+    same_line: np.ndarray,
+    predicted_var: np.ndarray | float = 0.0,
+) -> np.ndarray:
+    """Signature term of the field strength (log ratio, same vehicle vs any vehicle).
+
+    ``same_line`` says whether the prediction comes from the same lane line as the target
+    (tighter) or from the other line of the lane.
+    """
+    spread = np.where(same_line, model.sigma_log_strength_same, model.sigma_log_strength_other)
+    var = spread**2 + predicted_var
+    var_any = np.maximum(model.sigma_log_strength_any**2, var)
+    return _gaussian_ratio(np.asarray(log_strength, float), predicted_log_strength, var, var_any)
+
+
+def lane_change_probability(model: LinkModel, dx_m: np.ndarray) -> np.ndarray:
+    """Probability of changing lane over a hop of ``dx_m`` metres (either direction)."""
+    rate = model.lane_changes_per_km / 1000.0
+    return -np.expm1(-rate * np.maximum(np.asarray(dx_m, dtype=float), 0.0))
+
+
+def side_probability(
+    model: LinkModel, lane: np.ndarray, line: np.ndarray, side: np.ndarray
+) -> np.ndarray:
+    """P(observed ``side`` | vehicle in ``lane``, detected by a sensor on ``line``).
+
+    A vehicle in lane k is expected at side +1 from line k and −1 from line k + 1; from any
+    other line it is seen only with probability ``p_far_line``, on the side facing it.
+    """
+    lane, line, side = np.asarray(lane), np.asarray(line), np.asarray(side)
+    expected = np.where(line <= lane, 1, -1)
+    p_read = np.where(
+        side == 0,
+        model.p_side_unknown,
+        np.where(
+            side == expected, 1.0 - model.p_side_error - model.p_side_unknown, model.p_side_error
+        ),
+    )
+    bounding = (line == lane) | (line == lane + 1)
+    return p_read * np.where(bounding, 1.0, model.p_far_line)
+
+
+def false_side_probability(model: LinkModel, side: np.ndarray) -> np.ndarray:
+    """P(observed ``side``) for a false event: either side alike, 0 as often as for vehicles."""
+    return np.where(np.asarray(side) == 0, model.p_side_unknown, 0.5 * (1 - model.p_side_unknown))
+
+
+def lane_loglik(
+    model: LinkModel,
+    source_lane_prob: np.ndarray,
+    line: np.ndarray,
+    side: np.ndarray,
+    dx_m: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lane term of a link and the lane it puts the vehicle in at the target.
+
+    Parameters
+    ----------
+    source_lane_prob : array (n, n_lanes)
+        Probability of each lane at the source (one-hot for a known track lane; from the
+        side reading for a bare detection, see :func:`detection_lane_prob`).
+    line, side : arrays (n,)
+        The target detection's lane line and side reading.
+    dx_m : array (n,)
+        Hop length, metres (drives the lane-change probability).
+
+    Returns
+    -------
+    loglik : array (n,)
+        ``max_lane log[P(lane | source) · P(side | lane, line) / P_false(side)]``.
+    lane : array (n,) of int32
+        The maximising lane at the target.
+    """
+    prob = np.asarray(source_lane_prob, dtype=float)
+    n, n_lanes = prob.shape
+    q = lane_change_probability(model, dx_m)[:, None]
+    moved = prob * (1.0 - q)
+    if n_lanes > 1:
+        moved[:, 1:] += 0.5 * q * prob[:, :-1]
+        moved[:, :-1] += 0.5 * q * prob[:, 1:]
+    lanes = np.arange(n_lanes)[None, :]
+    reading = side_probability(model, lanes, np.asarray(line)[:, None], np.asarray(side)[:, None])
+    joint = moved * reading
+    best = np.argmax(joint, axis=1)
+    value = joint[np.arange(n), best]
+    with np.errstate(divide="ignore"):
+        loglik = np.log(value) - np.log(false_side_probability(model, side))
+    return loglik, best.astype(np.int32)
+
+
+def detection_lane_prob(model: LinkModel, layout: Layout, line: np.ndarray, side: np.ndarray):
+    """Lane distribution (n, n_lanes) implied by one detection's line and side reading.
+
+    Proportional to ``P(side | lane, line)`` over the lanes, so an edge line's detection is
+    sure of its lane and an inner line's is as sure as its side reading.
+    """
+    lanes = np.arange(layout.n_lanes)[None, :]
+    p = side_probability(model, lanes, np.asarray(line)[:, None], np.asarray(side)[:, None])
+    return p / p.sum(axis=1, keepdims=True)
+
+
+def detect_loglik(model: LinkModel, n_missed: np.ndarray) -> np.ndarray:
+    """log[(1 − p_l) · p_l^k]: the target detected after ``k`` missed sensors."""
+    return np.log1p(-model.p_miss) + np.asarray(n_missed, dtype=float) * np.log(model.p_miss)
+
+
+def link_loglik(
+    model: LinkModel,
+    *,
+    dt_s,
+    mean_s,
+    var_s2,
+    source_lane_prob,
+    line,
+    side,
+    dx_m,
+    n_missed,
+    occupancy_s,
+    predicted_log_occupancy,
+    log_strength,
+    predicted_log_strength,
+    same_line,
+    occupancy_var=0.0,
+    strength_var=0.0,
+) -> pd.DataFrame:
+    """Full link score, term by term, for ``n`` candidate links (all arguments length ``n``).
+
+    Returns a frame with columns ``time``, ``lane``, ``occupancy``, ``strength``, ``detect``,
+    ``total`` (log-likelihood ratios, nats) and ``target_lane`` (int). ``total`` includes
+    ``-log λ_f``; the trackers use ``cost = -total``.
+    """
+    time = time_loglik(model, dt_s, mean_s, var_s2)
+    lane, target_lane = lane_loglik(model, source_lane_prob, line, side, dx_m)
+    occ = occupancy_loglik(model, occupancy_s, predicted_log_occupancy, occupancy_var)
+    strength = strength_loglik(model, log_strength, predicted_log_strength, same_line, strength_var)
+    detect = detect_loglik(model, n_missed)
+    total = time + lane + occ + strength + detect - model.log_false_density
+    return pd.DataFrame(
+        {
+            "time": time,
+            "lane": lane,
+            "occupancy": occ,
+            "strength": strength,
+            "detect": detect,
+            "total": total,
+            "target_lane": target_lane,
+        }
+    )
+
+
+def entry_loglik(model: LinkModel, n_missed_before: np.ndarray, at_edge: np.ndarray) -> np.ndarray:
+    """Score of a detection that starts a track (nats).
+
+    A vehicle appears at the lane's flow rate; where the track starts at the road's start or
+    the window's start (``at_edge``) after ``n_missed_before`` undetected sensors, that costs
+    the misses; anywhere else the track is a break, at probability ``p_break``.
+    """
+    rate = np.log(model.flow_veh_per_h_lane / 3600.0) - model.log_false_density
+    edge = np.where(np.asarray(at_edge), 0.0, np.log(model.p_break))
+    return rate + detect_loglik(model, n_missed_before) + edge
+
+
+def exit_loglik(model: LinkModel, n_missed_after: np.ndarray, at_edge: np.ndarray) -> np.ndarray:
+    """Score of a track's last detection leading out of the road (nats): the sensors still
+    ahead of it went undetected, and a track that ends away from the road's end and the
+    window's end is a break."""
+    edge = np.where(np.asarray(at_edge), 0.0, np.log(model.p_break))
+    return np.asarray(n_missed_after, dtype=float) * np.log(model.p_miss) + edge
+
+
+# --------------------------------------------------------------------------- fitting
+
+
+def _robust_std(values: np.ndarray, min_count: int = 10) -> float:
+    """Interquartile range / 1.349: a standard deviation that a few outliers do not move."""
+    values = np.asarray(values, dtype=float)
+    values = values[np.isfinite(values)]
+    if values.size < min_count:
+        return float("nan")
+    q25, q75 = np.percentile(values, [25, 75])
+    return float((q75 - q25) / 1.349)
+
+
+def _track_codes(track) -> np.ndarray:
+    """Integer code per detection, −1 for a detection in no track."""
+    labels = pd.Series(np.asarray(track, dtype=object)).astype("string")
+    labels = labels.mask(labels.isin(["", "-1", "nan", "<NA>"]))
+    return pd.factorize(labels, use_na_sentinel=True)[0]
+
+
+def _track_lane(t: pd.DataFrame, n_lines: int) -> np.ndarray:
+    """Each row's track lane: the mode of its edge-line detections' lanes, else of all."""
+    line = t["line"].to_numpy()
+    edge = (line == 0) | (line == n_lines - 1)
+    pick = pd.DataFrame(
+        {"track": t["track"].to_numpy(), "lane": t["lane"].to_numpy(), "edge": edge}
+    )
+    pick = pick.sort_values(["track", "edge"], ascending=[True, False], kind="stable")
+    # Mode over the edge-line detections where a track has any, else over all of them.
+    best_edge = pick.groupby("track")["edge"].transform("max")
+    pick = pick[pick["edge"] == best_edge]
+    mode = pick.groupby(["track", "lane"]).size().reset_index(name="n")
+    mode = mode.sort_values(["track", "n", "lane"], ascending=[True, False, True])
+    mode = mode.drop_duplicates("track").set_index("track")["lane"]
+    return mode.reindex(t["track"].to_numpy()).to_numpy()
+
+
+def fit_link_model(
+    features: pd.DataFrame,
+    layout: Layout,
+    track,
+    base: LinkModel | None = None,
+) -> LinkModel:
+    """Estimate the link model's parameters from detections grouped into tracks.
+
+    Parameters
+    ----------
+    features : DataFrame
+        :func:`flowtrack.features.detection_features` of the detections.
+    layout : Layout
+        The sensor geometry.
+    track : array, same length as ``features``
+        Track (or truth vehicle) of each detection; empty, −1 or NaN for a detection judged
+        false. Fitting on truth gives the generating process's parameters; fitting on a
+        tracker's result gives a self-consistent model for a second pass.
+    base : LinkModel, optional
+        Values kept where the data cannot tell (too few samples); ``LinkModel()`` if omitted.
+
+    Returns
+    -------
+    LinkModel
+
+    Notes
+    -----
+    Spreads are robust (interquartile range / 1.349) so that a few wrong links in a
+    tracker's result do not inflate them. A track's lane is the mode of its edge-line
+    detections' lanes, so the side-error rate (inner-line detections disagreeing with it)
+    also absorbs the readings taken during lane changes. ``p_miss`` compares each track's
+    sensors with those bounding its lane between its first and last detection, so a track
+    that wrongly jumps lanes raises it.
+    """
+    base = base or LinkModel()
+    codes = _track_codes(track)
+    f = features.assign(track=codes)
+    params: dict[str, float] = {}
+    duration_h = (f["t_on"].max() - f["t_on"].min()) / 3600.0 if len(f) > 1 else 0.0
+    t = f[codes >= 0].sort_values(["track", "x_m", "line", "t_on"], kind="stable")
+    if t.empty or duration_h <= 0:
+        return base
+    params["false_per_sensor_h"] = max((codes < 0).sum() / (layout.n_sensors * duration_h), 0.01)
+    params["flow_veh_per_h_lane"] = max(t["track"].nunique() / duration_h / layout.n_lanes, 1.0)
+
+    track_ids = t["track"].to_numpy()
+    same = track_ids[1:] == track_ids[:-1]
+    a, b = t.iloc[:-1][same], t.iloc[1:][same]
+    dx = b["x_m"].to_numpy() - a["x_m"].to_numpy()
+    dt = b["t_on"].to_numpy() - a["t_on"].to_numpy()
+    same_line = a["line"].to_numpy() == b["line"].to_numpy()
+    colocated = (np.abs(dx) < 0.5) & ~same_line
+    params["sigma_time_s"] = max(_robust_std(dt[colocated]) / np.sqrt(2.0), 1e-3)
+
+    hop = (dx > 1.0) & (dt > 0)
+    speed = np.divide(dx, dt, out=np.full(dx.shape, np.nan), where=hop)
+    occ_a, occ_b = a["occupancy_s"].to_numpy(), b["occupancy_s"].to_numpy()
+    length = speed * 0.5 * (occ_a + occ_b)
+    if np.isfinite(length).sum() >= 10:
+        params["effective_length_m"] = float(np.nanmedian(length))
+    steady = hop & (np.minimum(occ_a, occ_b) > 10 * base.sigma_time_s)
+    params["sigma_log_occupancy"] = max(
+        _robust_std(np.log(occ_b / occ_a)[steady]) / np.sqrt(2), 0.01
+    )
+    params["sigma_log_occupancy_any"] = max(_robust_std(np.log(length)), 0.05)
+    d_str = b["log_strength"].to_numpy() - a["log_strength"].to_numpy()
+    params["sigma_log_strength_same"] = max(_robust_std(d_str[same_line]) / np.sqrt(2), 0.01)
+    params["sigma_log_strength_other"] = max(_robust_std(d_str[~same_line]) / np.sqrt(2), 0.01)
+    params["sigma_log_strength_any"] = _robust_std(f["log_strength"].to_numpy())
+
+    length_m = params.get("effective_length_m", base.effective_length_m)
+    from flowtrack.features import local_speed
+
+    prior = local_speed(f, v_min_mps=base.v_min_mps, v_max_mps=base.v_max_mps)
+    prior = prior[f.index.get_indexer(a.index)] * length_m / base.effective_length_m
+    params["speed_cv"] = max(_robust_std(np.log(speed / prior)[hop & same_line]), 0.02)
+
+    lane = _track_lane(t, layout.n_lines)
+    line, side = t["line"].to_numpy(), t["side"].to_numpy()
+    inner = (line > 0) & (line < layout.n_lines - 1)
+    bounding = (line == lane) | (line == lane + 1)
+    if inner.sum() >= 20:
+        expected = np.where(line <= lane, 1, -1)
+        params["p_side_unknown"] = max(float(np.mean(side[inner] == 0)), 1e-3)
+        params["p_side_error"] = max(
+            float(np.mean(side[inner & bounding] == -expected[inner & bounding])), 1e-3
+        )
+    params["p_far_line"] = max(float(np.mean(~bounding)), 1e-4)
+
+    edge = ~inner
+    steps = pd.DataFrame({"track": track_ids[edge], "lane": t["lane"].to_numpy()[edge]})
+    changes = (steps["lane"].diff().ne(0) & steps["track"].eq(steps["track"].shift())).sum()
+    extent_km = t.groupby("track")["x_m"].agg(lambda s: s.max() - s.min()).sum() / 1000.0
+    if extent_km > 1.0:
+        params["lane_changes_per_km"] = max(float(changes) / extent_km, 0.01)
+
+    span = (
+        t.assign(track_lane=lane)
+        .groupby("track")
+        .agg(
+            x0=("x_m", "min"),
+            x1=("x_m", "max"),
+            seen=("sensor", "nunique"),
+            lane=("track_lane", "first"),
+        )
+    )
+    expected_n = np.zeros(len(span))
+    for k in range(layout.n_lanes):
+        xs = np.sort(layout.x_m[layout.lane_sensors(k)])
+        rows = span["lane"].to_numpy() == k
+        lo = np.searchsorted(xs, span["x0"].to_numpy()[rows] - 0.25, side="left")
+        hi = np.searchsorted(xs, span["x1"].to_numpy()[rows] + 0.25, side="right")
+        expected_n[rows] = hi - lo
+    ok = expected_n >= 4
+    if ok.sum() >= 5:
+        seen = np.minimum(span["seen"].to_numpy()[ok], expected_n[ok])
+        params["p_miss"] = float(np.clip(1.0 - seen.sum() / expected_n[ok].sum(), 1e-3, 0.5))
+    return replace(base, **{k: float(v) for k, v in params.items() if np.isfinite(v)})
