@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -358,3 +361,31 @@ def test_smoother_is_more_accurate_than_filter():
     err_f = np.mean((f.x[:, 3:-3, 1] - 14.0) ** 2)
     err_s = np.mean((xs[:, 3:-3, 1] - 14.0) ** 2)
     assert err_s < 0.6 * err_f
+
+
+# --------------------------------------------------------------------------- Fig. 5(b)
+
+
+def _fig5b():
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "fig5b_kalman.py"
+    spec = importlib.util.spec_from_file_location("fig5b_kalman", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_fig5b_ordering_cv_below_ca_at_the_reference_setting():
+    fig5b = _fig5b()
+    values = fig5b.converged()
+    assert values["cv_half"] < values["ca_half"] < values["ca_full"]
+    curves = {name: fig5b.velocity_variance(name) for name in fig5b.FILTERS}
+    for curve in curves.values():  # converged, not still falling
+        assert abs(curve[-1] - curve[-5]) <= 1e-3 * curve[-1]
+
+
+def test_fig5b_ordering_is_conditional_as_reported():
+    # The benchmark's docstring says the ordering flips at 30 km/h; keep that claim true.
+    fig5b = _fig5b()
+    slow = fig5b.converged(speed_mps=30 / 3.6)
+    assert slow["cv_half"] > slow["ca_half"]
+    assert slow["ca_half"] < slow["ca_full"]
