@@ -20,8 +20,8 @@ is our assumption, stated here and in the JSON:
 - ``a_max`` = 0–100 km/h in 10 s = 2.78 m/s² (an ordinary car takes 9–12 s).
 - Speed 50 km/h (13.9 m/s), the urban limit on a road like Zhangba East Road: a detection every
   1.08 s.
-- Measurement variance ``r = (σ_t v)² + σ_x²`` with the library defaults σ_t = 0.03 s and
-  σ_x = 0.5 m: 0.42 m².
+- Measurement variance ``r = (σ_t v)² + σ_x²`` with the library defaults σ_t = 0.025 s and
+  σ_x = 0.5 m: 0.37 m².
 - CV's noise follows the same rule as CA's, each on its own driven state (Bar-Shalom): CV's
   white acceleration with ``Q_a`` = (0.5 a_max)² (the CV curve of the ordering) and a_max²
   (shown too). The per-step ``Q_a`` (m²/s⁴) becomes the continuous intensity with
@@ -29,32 +29,34 @@ is our assumption, stated here and in the JSON:
 - Prior at the first sensor: position variance 100 m², speed (5 m/s)², acceleration a_max².
   The steady state does not depend on it.
 
-Beyond the figure the script reports (1) the same curves with the discrete piecewise-constant
-noise (filterpy's ``Q_discrete_white_noise``, which the paper probably used), (2) a grid of
-speeds and ``σ_x`` showing where the ordering holds, (3) the measurement variance the paper's
-CA values imply, and (4) Monte Carlo runs on vehicles whose speed really varies, giving the
-filters' actual velocity error next to their self-assessed variance.
+The paper does not give its measurement noise either, so the figure is drawn twice: with our
+default ``r`` and with ``r`` calibrated so that CA a_max² converges to the paper's 7.5, which
+leaves the paper's other two values as predictions to check. Beyond the figure the script
+reports (1) the curves with the discrete piecewise-constant noise (filterpy's
+``Q_discrete_white_noise``, which the paper probably used), (2) grids over speed and ``σ_x``,
+(3) Monte Carlo runs on vehicles whose speed really varies, giving the filters' actual velocity
+error next to their self-assessed variance.
 
-What we find (numbers from the default run; ``tests/test_kalman.py`` asserts the ordering)
-------------------------------------------------------------------------------------------
-- The ordering CV < CA (0.5 a_max)² < CA a_max² is reproduced at the reference setting
-  (1.33 < 1.40 < 2.61 (m/s)²), but only by 5 % between CV and CA (0.5 a_max)², and it is not
-  robust: at 30 km/h, and at 50 km/h with σ_x = 0.3 m, CV's variance is above CA
-  (0.5 a_max)²'s. CV with ``Q_a = a_max²`` (3.69) is above CA with the same ``Q_a`` everywhere
-  on the grid but at 80 km/h with σ_x = 1 m.
-- The values are not the paper's: ours are about a third of its CA values (1.40 and 2.61
-  against 4.5 and 7.5) because our measurement noise is smaller. The paper's CA a_max² = 7.5
-  needs ``r`` ≈ 2.9 m² (σ ≈ 1.7 m — plausible if a detection's time stands anywhere in its
-  several-metre occupancy window); at that ``r`` CA (0.5 a_max)² comes to 4.1 (paper 4.5),
-  while CV comes to 2.4, not ~1: CV = 1 needs ``Q_a`` ≈ (0.27 a_max)², so the paper's CV
-  must have used a smaller noise than the rule it states for CA.
-- The discrete piecewise-constant noise gives nearly the same values (1.18, 2.77, 1.37, 2.47).
+What we find (numbers of the default run; ``tests/test_kalman.py`` asserts the orderings)
+-----------------------------------------------------------------------------------------
+- With ``r`` calibrated on the paper (2.85 m², σ ≈ 1.7 m: plausible if a detection's time
+  stands anywhere in its several-metre occupancy window), the ordering CV < CA (0.5 a_max)²
+  < CA a_max² is reproduced with a clear margin (2.39 < 4.11 < 7.5), and CA (0.5 a_max)²
+  comes to 4.11 against the paper's 4.5 — at any speed from 30 to 100 km/h (4.02–4.12). CV
+  comes to 2.39, not ~1; it reaches 1 only with ``Q_a`` ≈ (0.27 a_max)² (or at 126 km/h),
+  so the paper's CV must have used less noise than the rule it states for CA.
+- With our own sensor noise (``r`` = 0.37 m²) the CA values are about a third of the
+  paper's (1.30 and 2.43 against 4.5 and 7.5; CV 1.28), and CV (0.5 a_max)² is below
+  CA (0.5 a_max)² only above ~49 km/h: at the 50 km/h reference the ordering holds by 1.7 %,
+  a coincidence of the chosen speed, not a finding. CV with ``Q_a = a_max²`` is above CA
+  with the same ``Q_a`` at 30 and 50 km/h, below it at 80 km/h.
+- The discrete piecewise-constant noise gives nearly the same values (1.13, 2.62, 1.27, 2.29).
 - ``P_vv`` is each filter's own claim, set by the chosen noise levels; the paper's reason
   ("speed is not measured") explains why the unobserved acceleration costs CA variance at
   equal ``Q_a``, not which model wins. The actual errors (Monte Carlo, 1000 vehicles) are
   below every filter's ``P_vv`` (the ``Q_a`` rule overstates ordinary motion), and on vehicles
   whose speed swings by up to ±4 m/s (accelerations up to 2.5 m/s²) CV (0.5 a_max)² has the
-  lowest velocity error (MSE 0.53 against 0.83 and 1.43 for CA): the paper's practical
+  lowest velocity error (MSE 0.50 against 0.77 and 1.32 for CA): the paper's practical
   choice of CV holds here, for a reason its figure does not show.
 """
 
@@ -167,22 +169,51 @@ def converged(speed_mps: float = SPEED_MPS, r_m2: float | None = None) -> dict[s
     return {name: float(velocity_variance(name, speed_mps, r_m2)[-1]) for name in FILTERS}
 
 
-def implied_measurement_variance(speed_mps: float = SPEED_MPS) -> dict[str, float]:
-    """The ``r`` (m²) at which CA a_max² converges to the paper's 7.5, and what follows."""
-    r = brentq(
-        lambda r: velocity_variance("ca_full", speed_mps, r)[-1] - PAPER["ca_full"], 1e-3, 1e3
+def calibrated_measurement_variance(speed_mps: float = SPEED_MPS) -> float:
+    """The ``r`` (m²) at which CA a_max² converges to the paper's 7.5 (m/s)².
+
+    The paper does not give its measurement noise; calibrating it on one reported value
+    leaves the other two (CA (0.5 a_max)² ≈ 4.5, CV ≈ 1) as predictions to check.
+    """
+    target = PAPER["ca_full"]
+    return float(
+        brentq(lambda r: velocity_variance("ca_full", speed_mps, r)[-1] - target, 1e-3, 1e3)
     )
-    cv_fraction = brentq(
-        lambda f: velocity_variance("cv_half", speed_mps, r, q_a_fraction=f)[-1] - PAPER["cv_half"],
-        1e-6,
-        10.0,
+
+
+def cv_noise_for_paper_value(r_m2: float, speed_mps: float = SPEED_MPS) -> float:
+    """``Q_a / a_max²`` that makes CV converge to the paper's ~1 (m/s)² at ``r_m2``."""
+    target = PAPER["cv_half"]
+    return float(
+        brentq(
+            lambda f: velocity_variance("cv_half", speed_mps, r_m2, q_a_fraction=f)[-1] - target,
+            1e-6,
+            10.0,
+        )
     )
-    return {
-        "r_m2": r,
-        "sigma_m": float(np.sqrt(r)),
-        **{f"{name}_at_r": v for name, v in converged(speed_mps, r).items()},
-        "cv_q_a_over_a_max2_for_cv_eq_1": cv_fraction,
-    }
+
+
+def crossover_speed_kmh(low_kmh: float = 20.0, high_kmh: float = 120.0) -> float:
+    """Speed (km/h) above which CV (0.5 a_max)² has the lower variance than CA (0.5 a_max)²,
+    with the default measurement variance at each speed."""
+
+    def gap(kmh):
+        values = converged(kmh / 3.6)
+        return values["cv_half"] - values["ca_half"]
+
+    return float(brentq(gap, low_kmh, high_kmh))
+
+
+def calibrated_by_speed(speeds_kmh=(30, 50, 80, 100)) -> list[dict]:
+    """At each speed, ``r`` calibrated on the paper's CA a_max² and the converged variances."""
+    rows = []
+    for kmh in speeds_kmh:
+        r = calibrated_measurement_variance(kmh / 3.6)
+        values = converged(kmh / 3.6, r)
+        rows.append(
+            {"speed_kmh": kmh, "r_m2": r, **values, "ordering_holds": ordering_holds(values)}
+        )
+    return rows
 
 
 def sensitivity(speeds_kmh=(30, 50, 80), sigmas_x_m=(0.3, 0.5, 1.0)) -> list[dict]:
@@ -271,38 +302,43 @@ def _write_json(path: Path, payload: dict) -> None:
     os.replace(tmp, path)
 
 
-def _plot(path: Path, curves: dict[str, np.ndarray], varying: dict) -> None:
+def _plot(path: Path, curves_by_r: dict[float, dict[str, np.ndarray]], varying: dict) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.4))
     sensors = np.arange(1, N_SENSORS + 1)
     colours = {"cv_half": "C0", "cv_full": "C9", "ca_half": "C1", "ca_full": "C3"}
-    for name, curve in curves.items():
-        left.plot(sensors, curve, marker=".", color=colours[name], label=LABELS[name])
-        right.plot(sensors, varying[name]["mse_by_sensor"], color=colours[name], label=LABELS[name])
-    for name, value in PAPER.items():
-        left.axhline(value, color=colours[name], linestyle=":", linewidth=1)
-    left.set_ylim(0, 10)
-    left.set_xlabel("sensors passed")
-    left.set_ylabel("Kalman velocity variance $P_{vv}$ (m/s)$^2$")
-    left.set_title("Fig. 5(b) reproduction (dotted: paper's converged values)", fontsize=10)
-    left.legend(fontsize=8)
-    right.set_xlabel("sensors passed")
-    right.set_ylabel("actual velocity MSE (m/s)$^2$")
-    right.set_title("Monte Carlo, speed varying ±4 m/s (actual error)", fontsize=10)
-    right.legend(fontsize=8)
+    titles = ["default r", "r calibrated on the paper's CA $a_{max}^2$"]
+    for ax, (r, curves), title in zip(axes, curves_by_r.items(), titles, strict=False):
+        for name, curve in curves.items():
+            ax.plot(sensors, curve, marker=".", color=colours[name], label=LABELS[name])
+        for name, value in PAPER.items():
+            ax.axhline(value, color=colours[name], linestyle=":", linewidth=1)
+        ax.set_ylim(0, 10)
+        ax.set_xlabel("sensors passed")
+        ax.set_ylabel("Kalman velocity variance $P_{vv}$ (m/s)$^2$")
+        ax.set_title(f"{title}: r = {r:.2f} m² (dotted: paper)", fontsize=10)
+        ax.legend(fontsize=8)
+    for name in FILTERS:
+        axes[2].plot(
+            sensors, varying[name]["mse_by_sensor"], color=colours[name], label=LABELS[name]
+        )
+    axes[2].set_xlabel("sensors passed")
+    axes[2].set_ylabel("actual velocity MSE (m/s)$^2$")
+    axes[2].set_title("Monte Carlo, speed swinging up to ±4 m/s, default r", fontsize=10)
+    axes[2].legend(fontsize=8)
     fig.suptitle(
-        f"one vehicle, sensors every {SPACING_M:g} m, {SPEED_MPS * 3.6:g} km/h, "
-        f"r = {measurement_variance(SPEED_MPS):.2f} m², $a_{{max}}$ = {A_MAX_MPS2:.2f} m/s²",
+        f"Fig. 5(b): one vehicle, sensors every {SPACING_M:g} m, {SPEED_MPS * 3.6:g} km/h, "
+        f"$a_{{max}}$ = {A_MAX_MPS2:.2f} m/s²",
         fontsize=10,
     )
     fig.tight_layout()
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
-    fig.savefig(tmp, format="png", dpi=110)
+    fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
     os.replace(tmp, path)
 
@@ -315,46 +351,74 @@ def main(argv=None) -> int:
     parser.add_argument("--no-plot", action="store_true")
     args = parser.parse_args(argv)
 
+    r_default = float(measurement_variance(SPEED_MPS))
+    r_paper = calibrated_measurement_variance()
     curves = {name: velocity_variance(name) for name in FILTERS}
+    curves_paper = {name: velocity_variance(name, r_m2=r_paper) for name in FILTERS}
     values = {name: float(c[-1]) for name, c in curves.items()}
-    settled = {name: bool(abs(c[-1] - c[-5]) <= 1e-3 * c[-1]) for name, c in curves.items()}
+    values_paper = {name: float(c[-1]) for name, c in curves_paper.items()}
+    settled = {
+        name: bool(abs(c[-1] - c[-5]) <= 1e-3 * c[-1])
+        for name, c in [*curves.items(), *curves_paper.items()]
+    }
     discrete = {name: float(velocity_variance_discrete(name)[-1]) for name in FILTERS}
-    implied = implied_measurement_variance()
+    cv_fraction = cv_noise_for_paper_value(r_paper)
+    crossover = crossover_speed_kmh()
     grid = sensitivity()
+    grid_paper = calibrated_by_speed()
     steady = monte_carlo(args.vehicles, args.seed, amplitude_mps=0.0)
     varying = monte_carlo(args.vehicles, args.seed)
 
-    print(f"Fig. 5(b): converged Kalman velocity variance, (m/s)^2, at {SPEED_MPS * 3.6:g} km/h,")
-    print(f"  sensors every {SPACING_M:g} m, r = {measurement_variance(SPEED_MPS):.3f} m^2")
-    print(f"{'filter':<10}{'ours':>8}{'discrete':>10}{'paper':>8}{'MC const':>10}{'MC vary':>10}")
+    print(
+        f"Fig. 5(b): converged Kalman velocity variance P_vv, (m/s)^2; one vehicle at "
+        f"{SPEED_MPS * 3.6:g} km/h, sensors every {SPACING_M:g} m"
+    )
+    print(
+        f"  default r = {r_default:.3f} m^2 (sigma_t {SIGMA_T_S} s, sigma_x {SIGMA_X_M} m); "
+        f"paper-calibrated r = {r_paper:.3f} m^2 (CA a_max^2 -> 7.5)"
+    )
+    print(
+        f"{'filter':<10}{'default r':>10}{'paper r':>9}{'paper':>7}{'discrete':>10}"
+        f"{'MC const':>10}{'MC vary':>9}"
+    )
     for name in FILTERS:
         paper = f"{PAPER[name]:.1f}" if name in PAPER else "-"
         print(
-            f"{name:<10}{values[name]:>8.3f}{discrete[name]:>10.3f}{paper:>8}"
-            f"{steady[name]['mse']:>10.3f}{varying[name]['mse']:>10.3f}"
+            f"{name:<10}{values[name]:>10.3f}{values_paper[name]:>9.3f}{paper:>7}"
+            f"{discrete[name]:>10.3f}{steady[name]['mse']:>10.3f}{varying[name]['mse']:>9.3f}"
         )
-    verdict = "REPRODUCED" if ordering_holds(values) else "NOT reproduced"
-    margin = values["ca_half"] / values["cv_half"] - 1
+    print("  (discrete: piecewise-constant noise at default r; MC: actual velocity MSE, default r)")
+    for label, vals in [("default r", values), ("paper-calibrated r", values_paper)]:
+        verdict = "holds" if ordering_holds(vals) else "does NOT hold"
+        margin = vals["ca_half"] / vals["cv_half"] - 1
+        print(
+            f"ordering CV(0.5a)^2 < CA(0.5a)^2 < CA(a)^2 at {label}: {verdict} "
+            f"(CA(0.5a)^2 vs CV(0.5a)^2: {margin:+.1%})"
+        )
+    print(f"at default r, CV(0.5a)^2 is below CA(0.5a)^2 only above {crossover:.1f} km/h")
     print(
-        f"ordering CV(0.5a)^2 < CA(0.5a)^2 < CA(a)^2: {verdict} (CA(0.5a)^2 - CV: {margin:+.1%}); "
-        f"all settled: {all(settled.values())}"
+        f"at paper-calibrated r, CV converges to 1 only with Q_a = {cv_fraction:.3f} a_max^2 "
+        f"= ({np.sqrt(cv_fraction):.2f} a_max)^2"
     )
+    print(f"all curves settled (last 5 sensors within 0.1 %): {all(settled.values())}")
     best = min(FILTERS, key=lambda n: varying[n]["mse"])
     print(f"lowest actual velocity MSE on speed-varying vehicles: {best}")
-    print(
-        f"paper's CA a_max^2 = 7.5 implies r = {implied['r_m2']:.2f} m^2 "
-        f"(sigma {implied['sigma_m']:.2f} m); there CA(0.5a)^2 = {implied['ca_half_at_r']:.2f} "
-        f"(paper 4.5), CV(0.5a)^2 = {implied['cv_half_at_r']:.2f} (paper 1); CV = 1 needs "
-        f"Q_a = {implied['cv_q_a_over_a_max2_for_cv_eq_1']:.3f} a_max^2"
-    )
-    print("sensitivity (converged P_vv):")
-    print(f"{'km/h':>6}{'sx m':>6}{'r m2':>7}" + "".join(f"{n:>9}" for n in FILTERS) + "  ordering")
-    for row in grid:
+    for title, rows in [
+        ("sensitivity at default sigma_t, converged P_vv:", grid),
+        ("r calibrated on the paper's CA a_max^2 = 7.5 at each speed:", grid_paper),
+    ]:
+        print(title)
         print(
-            f"{row['speed_kmh']:>6}{row['sigma_x_m']:>6}{row['r_m2']:>7.2f}"
-            + "".join(f"{row[n]:>9.3f}" for n in FILTERS)
-            + f"  {row['ordering_holds']}"
+            f"{'km/h':>6}{'sx m':>6}{'r m2':>7}"
+            + "".join(f"{n:>9}" for n in FILTERS)
+            + "  ordering"
         )
+        for row in rows:
+            print(
+                f"{row['speed_kmh']:>6}{row.get('sigma_x_m', '-'):>6}{row['r_m2']:>7.2f}"
+                + "".join(f"{row[n]:>9.3f}" for n in FILTERS)
+                + f"  {row['ordering_holds']}"
+            )
 
     payload = {
         "experiment": "Ren-Tu-Geng Fig. 5(b): Kalman velocity variance, CV vs CA",
@@ -364,7 +428,8 @@ def main(argv=None) -> int:
             "speed_mps": SPEED_MPS,
             "spacing_m": SPACING_M,
             "n_sensors": N_SENSORS,
-            "r_m2": float(measurement_variance(SPEED_MPS)),
+            "r_m2_default": r_default,
+            "r_m2_paper_calibrated": r_paper,
             "sigma_t_s": SIGMA_T_S,
             "sigma_x_m": SIGMA_X_M,
             "noise_model": "continuous white noise (CWNA for CV, CWPA for CA), "
@@ -374,13 +439,18 @@ def main(argv=None) -> int:
             "prior_var_accel_m2s4": A_MAX_MPS2**2,
         },
         "paper": PAPER,
-        "converged": values,
-        "settled_within_1e-3": settled,
-        "ordering_holds": ordering_holds(values),
-        "curves": {name: c.tolist() for name, c in curves.items()},
-        "converged_discrete_noise": discrete,
-        "implied_by_paper": implied,
-        "sensitivity": grid,
+        "converged_default_r": values,
+        "converged_paper_r": values_paper,
+        "all_settled_within_1e-3": all(settled.values()),
+        "ordering_holds_default_r": ordering_holds(values),
+        "ordering_holds_paper_r": ordering_holds(values_paper),
+        "cv_below_ca_above_kmh_default_r": crossover,
+        "cv_q_a_over_a_max2_for_paper_cv_at_paper_r": cv_fraction,
+        "curves_default_r": {name: c.tolist() for name, c in curves.items()},
+        "curves_paper_r": {name: c.tolist() for name, c in curves_paper.items()},
+        "converged_discrete_noise_default_r": discrete,
+        "sensitivity_default_sigma_t": grid,
+        "paper_calibrated_by_speed": grid_paper,
         "monte_carlo": {
             "vehicles": args.vehicles,
             "seed": args.seed,
@@ -390,7 +460,7 @@ def main(argv=None) -> int:
     }
     _write_json(args.out / "fig5b_kalman.json", payload)
     if not args.no_plot:
-        _plot(args.out / "fig5b_kalman.png", curves, varying)
+        _plot(args.out / "fig5b_kalman.png", {r_default: curves, r_paper: curves_paper}, varying)
     print(f"wrote {args.out / 'fig5b_kalman.json'}" + ("" if args.no_plot else " and .png"))
     return 0
 

@@ -85,7 +85,8 @@ def test_white_noise_intensity_matches_one_step_spread():
 
 
 def test_measurement_variance_default():
-    assert K.measurement_variance(50 / 3.6) == pytest.approx((0.03 * 50 / 3.6) ** 2 + 0.25)
+    assert K.measurement_variance(20.0, 0.02, 0.5) == pytest.approx(0.4**2 + 0.5**2)
+    assert K.measurement_variance(0.0) == pytest.approx(K.SIGMA_X_M**2)
     assert K.measurement_variance(-10.0) == K.measurement_variance(10.0)
 
 
@@ -374,18 +375,26 @@ def _fig5b():
     return module
 
 
-def test_fig5b_ordering_cv_below_ca_at_the_reference_setting():
+def test_fig5b_ordering_with_the_paper_calibrated_measurement_noise():
+    # r fitted to one reported value (CA a_max² = 7.5); the ordering and CA (0.5 a_max)² ≈ 4.5
+    # are then predictions.
     fig5b = _fig5b()
-    values = fig5b.converged()
+    r = fig5b.calibrated_measurement_variance()
+    curves = {name: fig5b.velocity_variance(name, r_m2=r) for name in fig5b.FILTERS}
+    values = {name: curve[-1] for name, curve in curves.items()}
+    assert values["ca_full"] == pytest.approx(7.5, rel=1e-6)
     assert values["cv_half"] < values["ca_half"] < values["ca_full"]
-    curves = {name: fig5b.velocity_variance(name) for name in fig5b.FILTERS}
+    assert values["ca_half"] == pytest.approx(fig5b.PAPER["ca_half"], rel=0.15)
     for curve in curves.values():  # converged, not still falling
         assert abs(curve[-1] - curve[-5]) <= 1e-3 * curve[-1]
 
 
-def test_fig5b_ordering_is_conditional_as_reported():
-    # The benchmark's docstring says the ordering flips at 30 km/h; keep that claim true.
+def test_fig5b_ordering_at_our_sensor_noise_depends_on_speed_as_reported():
+    # The benchmark reports that with our default r the CV < CA (0.5 a_max)² ordering holds
+    # only above ~49 km/h; keep that claim true on both sides.
     fig5b = _fig5b()
+    fast = fig5b.converged(speed_mps=80 / 3.6)
     slow = fig5b.converged(speed_mps=30 / 3.6)
-    assert slow["cv_half"] > slow["ca_half"]
-    assert slow["ca_half"] < slow["ca_full"]
+    assert fig5b.ordering_holds(fast)
+    assert slow["cv_half"] > slow["ca_half"] and slow["ca_half"] < slow["ca_full"]
+    assert 30 < fig5b.crossover_speed_kmh() < 80

@@ -36,10 +36,10 @@ import numpy as np
 A_MAX_MPS2 = 100 / 3.6 / 10
 """The paper's ``a_max``: an ordinary car's 0–100 km/h in about 10 s, 2.78 m/s²."""
 
-SIGMA_T_S = 0.03
-"""Default timing noise of one detection, seconds: a per-sensor NTP offset of 1–20 ms with
-1 % outliers of 50–200 ms (about 17 ms rms together) ⊕ the magnetometer's 66 ms sampling
-period quantising the trigger instant (66/√12 ≈ 19 ms rms)."""
+SIGMA_T_S = 0.025
+"""Default timing noise of one detection, seconds: a per-sensor NTP offset of 1–20 ms ⊕ the
+magnetometer's 66 ms sampling period quantising the trigger instant (66/√12 ≈ 19 ms rms).
+The same value as the link model's ``sigma_time_s`` (``flowtrack.costs``)."""
 
 SIGMA_X_M = 0.5
 """Default spread of where along the road a detection fires, metres (a GUESS): the trigger
@@ -183,7 +183,7 @@ def measurement_variance(speed_mps, sigma_t_s=SIGMA_T_S, sigma_x_m=SIGMA_X_M):
     Returns
     -------
     float or ndarray
-        Measurement variance, m². 0.42 m² at 50 km/h with the defaults.
+        Measurement variance, m². 0.37 m² at 50 km/h with the defaults.
     """
     v = np.abs(np.asarray(speed_mps, dtype=float))
     return (sigma_t_s * v) ** 2 + sigma_x_m**2
@@ -332,7 +332,9 @@ def predict_arrival(x, P, x_target, q, *, r=0.0, clock_var=0.0, v_min=V_MIN_MPS)
         Position variance of the target detection, m² (its trigger/placement spread
         ``σ_x²``; the timing part belongs in ``clock_var``).
     clock_var : float or array, optional
-        Variance of the target sensor's clock error ``Δt``, s² (e.g. ``SIGMA_T_S**2``).
+        Variance of the target detection's timing error ``Δt``, s² (e.g. ``SIGMA_T_S**2``).
+        Leave 0 when the caller adds timing noise itself (``flowtrack.costs.time_loglik``
+        adds ``2 σ_t²``); the source's timing noise is already in ``P`` through ``r``.
     v_min : float, optional
         Speed floor, m/s (default :data:`V_MIN_MPS`).
 
