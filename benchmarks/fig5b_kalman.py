@@ -63,13 +63,11 @@ What we find (numbers of the default run; ``tests/test_kalman.py`` asserts the o
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
+from _results import RESULTS_DIR, save_figure, write_json
 from scipy.optimize import brentq
 
 from flowtrack.kalman import (
@@ -293,15 +291,6 @@ def monte_carlo(n_vehicles: int = 1000, seed: int = 0, amplitude_mps: float = 4.
     return out
 
 
-def _write_json(path: Path, payload: dict) -> None:
-    """Write atomically: a temporary file beside the destination, then a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w", encoding="utf-8") as fh:
-        json.dump(payload, fh, indent=2)
-    os.replace(tmp, path)
-
-
 def _plot(path: Path, curves_by_r: dict[float, dict[str, np.ndarray]], varying: dict) -> None:
     import matplotlib
 
@@ -336,16 +325,13 @@ def _plot(path: Path, curves_by_r: dict[float, dict[str, np.ndarray]], varying: 
         fontsize=10,
     )
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    fig.savefig(tmp, format="png", dpi=100)
+    save_figure(fig, path)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR)
     parser.add_argument("--vehicles", type=int, default=1000, help="Monte Carlo vehicles")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-plot", action="store_true")
@@ -458,7 +444,7 @@ def main(argv=None) -> int:
             "speed_varying_4mps": varying,
         },
     }
-    _write_json(args.out / "fig5b_kalman.json", payload)
+    write_json(args.out / "fig5b_kalman.json", payload)
     if not args.no_plot:
         _plot(args.out / "fig5b_kalman.png", {r_default: curves, r_paper: curves_paper}, varying)
     print(f"wrote {args.out / 'fig5b_kalman.json'}" + ("" if args.no_plot else " and .png"))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -368,8 +369,10 @@ def test_smoother_is_more_accurate_than_filter():
 
 
 def _fig5b():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "fig5b_kalman.py"
-    spec = importlib.util.spec_from_file_location("fig5b_kalman", path)
+    benchmarks = Path(__file__).resolve().parents[1] / "benchmarks"
+    if str(benchmarks) not in sys.path:
+        sys.path.insert(0, str(benchmarks))  # the script imports its sibling _results
+    spec = importlib.util.spec_from_file_location("fig5b_kalman", benchmarks / "fig5b_kalman.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

@@ -1,0 +1,41 @@
+"""Where benchmarks put their results, written so that a failed run leaves no half file."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+
+
+@contextmanager
+def _staged(path: Path) -> Iterator[str]:
+    """A temporary file beside ``path``, renamed onto it when the block succeeds."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def write_json(path, payload: dict) -> Path:
+    """Write ``payload`` as indented JSON, atomically."""
+    path = Path(path)
+    with _staged(path) as tmp, open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(payload, fh, indent=2)
+    return path
+
+
+def save_figure(fig, path, dpi: int = 100) -> Path:
+    """Save a matplotlib figure as PNG, atomically."""
+    path = Path(path)
+    with _staged(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)
+    return path
