@@ -4,11 +4,12 @@ Run from the repository root (one benchmark at a time, niced: the machine is sha
 
     PYTHONPATH=src nice /work/venv/bin/python benchmarks/kalman_throughput.py
 
-Synthetic tracks (ragged, 1–2 detections per 7.5 m, co-located pairs a few ms apart, a few
-minute-long stops) are laid out with :func:`flowtrack.kalman.pad_tracks`, filtered and
-smoothed in one batch per model; the one-hop tracker's inner step (predict + update of every
-live track, arrival times of every track × candidate pair) is timed on its own; and the
-same filter called one track at a time on a sample gives the per-track loop it replaces.
+Synthetic tracks (ragged, 100–300 detections, a cross-section every 7.5 m seen by both lane
+lines a few ms apart, now and then a stop of 1–3 min) are laid out with
+:func:`flowtrack.kalman.pad_tracks`, filtered and smoothed in one batch per model; the one-hop
+tracker's inner step (predict + update of every live track, arrival times of every track ×
+candidate pair) is timed on its own; and the same filter called one track at a time on a
+sample gives the per-track loop it replaces.
 Prints a table and writes ``benchmarks/results/kalman_throughput.json``. It measures and
 asserts nothing.
 """

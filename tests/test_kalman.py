@@ -154,11 +154,18 @@ def test_update_keeps_covariance_symmetric_psd(k, seed, r):
     assert P1[0, 0] <= P[0, 0] * (1 + 1e-9) and S >= r
 
 
-def test_filter_refuses_times_going_backwards():
-    with pytest.raises(ValueError, match="times decrease"):
-        K.filter_batch(
-            [0.0, 2.0, 1.0], [0.0, 15.0, 30.0], *K.initial_state("cv", 0, 10, 1, 1), 1, 1
-        )
+def test_filter_refuses_times_going_backwards_or_not_finite():
+    prior = K.initial_state("cv", 0, 10, 1, 1)
+    with pytest.raises(ValueError, match=r"times decrease at index \(\), step 2"):
+        K.filter_batch([0.0, 2.0, 1.0], [0.0, 15.0, 30.0], *prior, 1, 1)
+    with pytest.raises(ValueError, match=r"index \(1, 0\) is not finite"):
+        K.filter_batch([[0.0, 1.0], [np.nan, 1.0]], 0.0, *prior, 1, 1)
+
+
+def test_filter_of_no_tracks_is_empty():
+    x0, P0 = K.initial_state("ca", np.zeros(0), 10.0, 1.0, 1.0)
+    f = K.filter_batch(np.zeros((0, 0)), np.zeros((0, 0)), x0, P0, 1.0, 1.0)
+    assert f.x.shape == (0, 0, 3) and f.P.shape == (0, 0, 3, 3)
 
 
 # --------------------------------------------------------------------------- arrival time
@@ -244,6 +251,7 @@ def test_filter_through_a_long_stop_stays_finite():
         f = K.filter_batch(t, x, x0, P0, q, 0.4)
         assert np.all(np.isfinite(f.x)) and np.all(np.isfinite(f.P))
         assert np.all(np.linalg.eigvalsh(f.P).min(axis=-1) > 0)
+        assert abs(f.x[7, 1] - 6.0) < 0.3  # speed recovered two detections after the wait
         tau, var = K.predict_arrival(f.x[4], f.P[4], x[5], q)  # right after the stop began
         assert np.isfinite(tau) and np.isfinite(var) and var > 0
         xs, Ps = K.rts_smooth(t, f.x, f.P, q)

@@ -394,7 +394,10 @@ class Filtered(NamedTuple):
 
 
 def _steps(t) -> np.ndarray:
-    """Time steps along the last axis; raise on a step backwards."""
+    """Time steps along the last axis; raise on a non-finite time or a step backwards."""
+    if not np.isfinite(t).all():
+        where = tuple(int(i) for i in np.argwhere(~np.isfinite(t))[0])
+        raise ValueError(f"time at index {where} is not finite")
     dt = np.diff(t, axis=-1)
     bad = np.argwhere(dt < 0)
     if bad.size:
@@ -431,7 +434,17 @@ def filter_batch(t, z, x0, P0, q, r) -> Filtered:
     Raises
     ------
     ValueError
-        If the times decrease along a track.
+        If a time is not finite or the times decrease along a track.
+
+    Notes
+    -----
+    Stop-and-go: after a wait of minutes the prediction has run kilometres ahead with a huge
+    covariance, and the first detection after the wait pulls it back along the position–speed
+    correlation, which can leave a near-zero or even negative speed; the next detection
+    restores it. :func:`predict_arrival` floors such speeds;
+    a tracker that knows a vehicle waited (a gap ≫ spacing / speed) may prefer to restart the
+    speed from a local prior. Zero steps (co-located sensors) are exact: no process noise,
+    two measurements at one instant.
     """
     t = np.asarray(t, dtype=float)
     z = np.broadcast_to(np.asarray(z, dtype=float), t.shape)
