@@ -156,7 +156,7 @@ def test_update_keeps_covariance_symmetric_psd(k, seed, r):
 
 def test_filter_refuses_times_going_backwards_or_not_finite():
     prior = K.initial_state("cv", 0, 10, 1, 1)
-    with pytest.raises(ValueError, match=r"times decrease at index \(\), step 2"):
+    with pytest.raises(ValueError, match=r"t\[\(2,\)\] = 1 s after t\[\(1,\)\] = 2 s"):
         K.filter_batch([0.0, 2.0, 1.0], [0.0, 15.0, 30.0], *prior, 1, 1)
     with pytest.raises(ValueError, match=r"index \(1, 0\) is not finite"):
         K.filter_batch([[0.0, 1.0], [np.nan, 1.0]], 0.0, *prior, 1, 1)

@@ -355,7 +355,8 @@ def predict_arrival(x, P, x_target, q, *, r=0.0, clock_var=0.0, v_min=V_MIN_MPS)
     arrival. ``τ`` is then at most ``d / v_min`` (30 s for 15 m at the default), and its
     variance grows with ``τ`` through ``τ² P_vv`` and the process noise ``∝ τ³`` (CV) or
     ``τ⁵`` (CA) and is divided by ``v_min²``: finite, large, and honest about not knowing
-    when a queue moves on. The Gaussian is a poor shape for such heavy-tailed waits; the
+    when a queue moves on (``h`` keeps the unfloored sensitivities, which overstates the
+    variance there: the safe side). The Gaussian is a poor shape for such heavy-tailed waits; the
     link model should cap their weight. For ``d < 0`` (a co-located sensor slightly
     behind) the same formulas give a small negative ``τ`` with noise of ``|τ|``.
     """
@@ -401,8 +402,12 @@ def _steps(t) -> np.ndarray:
     dt = np.diff(t, axis=-1)
     bad = np.argwhere(dt < 0)
     if bad.size:
-        where = tuple(int(i) for i in bad[0])
-        raise ValueError(f"times decrease at index {where[:-1]}, step {where[-1] + 1}")
+        before = tuple(int(i) for i in bad[0])
+        after = (*before[:-1], before[-1] + 1)
+        raise ValueError(
+            f"times decrease along the last axis: t[{after}] = {t[after]:g} s "
+            f"after t[{before}] = {t[before]:g} s"
+        )
     return dt
 
 
