@@ -1,0 +1,215 @@
+"""From per-detection track labels to the contract's result tables.
+
+Every tracker ends by labelling each detection with a track (or as false); :func:`build_result`
+turns those labels into ``assignments``, ``tracks`` and ``trajectories``: it numbers the tracks
+in a canonical order, smooths each one with a constant-velocity Kalman filter and RTS smoother
+(:mod:`flowtrack.kalman`), and reads each detection's lane from the track's lane-line pattern.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from flowtrack import kalman
+from flowtrack.io import Result
+
+DETECTION_LEAD_M = 0.5
+"""A detection starts when the front bumper is about this far (metres) before the sensor
+(../shared/docs/sensing.md), so the front bumper is at ``x_sensor − 0.5 m`` at ``t_on``."""
+
+SMOOTHING_Q = 1.0
+"""White-acceleration intensity (m²/s³) of the smoothing CV model: a speed variance growth of
+1 (m/s)² per second, ordinary traffic accelerations of about 1 m/s²."""
+
+LANE_WINDOW = 5
+"""Detections over which a track's lane reading is taken by weighted majority."""
+
+
+def track_order(features: pd.DataFrame, labels: np.ndarray) -> np.ndarray:
+    """Canonical number of each detection's track: tracks sorted by first time then position.
+
+    Returns an int64 array, −1 for detections with a negative label. The numbering depends
+    only on the tracks' contents, not on the labels a solver happened to give them.
+    """
+    labels = np.asarray(labels)
+    out = np.full(labels.shape, -1, dtype=np.int64)
+    keep = labels >= 0
+    if not keep.any():
+        return out
+    frame = pd.DataFrame(
+        {
+            "label": labels[keep],
+            "t": features["t_on"].to_numpy()[keep],
+            "x": features["x_m"].to_numpy()[keep],
+        }
+    )
+    first = frame.groupby("label").agg(t=("t", "min"), x=("x", "min")).sort_values(["t", "x"])
+    rank = pd.Series(np.arange(len(first)), index=first.index)
+    out[keep] = rank.reindex(frame["label"]).to_numpy()
+    return out
+
+
+def smooth_tracks(features: pd.DataFrame, number: np.ndarray, q: float = SMOOTHING_Q):
+    """RTS-smoothed front-bumper position (m) and speed (m/s) at each detection.
+
+    ``number`` is the track of each detection (−1: none; those rows get NaN). Tracks are
+    smoothed all at once with :func:`flowtrack.kalman.filter_batch` on padded rows.
+    """
+    n = len(features)
+    position, speed = np.full(n, np.nan), np.full(n, np.nan)
+    rows = np.flatnonzero(number >= 0)
+    if rows.size == 0:
+        return position, speed
+    t = features["t_on"].to_numpy()[rows]
+    z = features["x_m"].to_numpy()[rows] - DETECTION_LEAD_M
+    padded = kalman.pad_tracks(number[rows], t, z)
+    # Start each track at its first detection with its own occupancy-speed reading.
+    first = np.zeros(padded.track.size, dtype=np.intp)
+    first[padded.row[padded.col == 0]] = np.flatnonzero(padded.col == 0)
+    v0 = features["occupancy_speed_mps"].to_numpy()[rows][first]
+    x0, P0 = kalman.initial_state("cv", padded.z[:, 0], v0, 4.0, (0.5 * v0) ** 2 + 1.0)
+    r = kalman.measurement_variance(v0)[:, None]
+    filtered = kalman.filter_batch(padded.t, padded.z, x0, P0, q, r)
+    xs, _ = kalman.rts_smooth(padded.t, filtered.x, filtered.P, q)
+    position[rows] = xs[padded.row, padded.col, 0]
+    speed[rows] = xs[padded.row, padded.col, 1]
+    return position, speed
+
+
+def track_lanes(features: pd.DataFrame, number: np.ndarray, n_lanes: int) -> np.ndarray:
+    """Lane at each detection of a track: a weighted majority of apparent lanes nearby.
+
+    Over the :data:`LANE_WINDOW` detections of the same track nearest in time, edge-line
+    detections (sure of their lane) count three times, inner-line detections once (their
+    side reading may be wrong), side-0 readings not at all. −1 for detections in no track.
+    """
+    n = len(features)
+    lane = np.full(n, -1, dtype=np.int32)
+    rows = np.flatnonzero(number >= 0)
+    if rows.size == 0 or n_lanes < 1:
+        return lane
+    f = features.iloc[rows]
+    line = f["line"].to_numpy()
+    weight = np.where((line == 0) | (line == n_lanes), 3.0, 1.0)
+    weight[(f["side"].to_numpy() == 0) & (line > 0) & (line < n_lanes)] = 0.0
+    order = np.lexsort((f["t_on"].to_numpy(), number[rows]))
+    group = number[rows][order]
+    apparent = f["lane"].to_numpy()[order]
+    votes = np.empty((rows.size, n_lanes))
+    for k in range(n_lanes):
+        vote = pd.Series(np.where(apparent == k, weight[order], 0.0))
+        votes[:, k] = (
+            vote.groupby(group).rolling(LANE_WINDOW, center=True, min_periods=1).sum().to_numpy()
+        )
+    # Ties (no vote at all) keep the detection's own apparent lane.
+    best = np.where(votes.max(axis=1) > 0, votes.argmax(axis=1), apparent)
+    lane[rows[order]] = best
+    return lane
+
+
+def build_result(
+    detections: pd.DataFrame,
+    features: pd.DataFrame,
+    labels: np.ndarray,
+    n_lanes: int,
+    q: float = SMOOTHING_Q,
+) -> Result:
+    """The contract's result tables from a label per detection.
+
+    Parameters
+    ----------
+    detections : DataFrame
+        The input detections (``det_id`` is used), in the same row order as ``features``.
+    features : DataFrame
+        :func:`flowtrack.features.detection_features` of the detections.
+    labels : array of int
+        Track label of each detection, any non-negative integers; negative = judged false.
+    n_lanes : int
+        Number of lanes of the layout.
+    q : float
+        Smoothing process noise, m²/s³.
+
+    Returns
+    -------
+    Result
+        ``assignments`` (``det_id, track_id``; one row per detection, empty track id for a
+        false detection), ``tracks`` (``track_id, t_start, t_end`` s, ``x_start_m, x_end_m``,
+        ``n_detections, mean_speed_mps, lane_changes``) and ``trajectories`` (``track_id, t``
+        s, ``x_m`` front bumper, ``lane, speed_mps``: the smoothed state at each detection).
+        Track ids are ``T000001``, ... in order of first detection time.
+    """
+    number = track_order(features, labels)
+    position, speed = smooth_tracks(features, number, q)
+    lane = track_lanes(features, number, n_lanes)
+    names = np.array(
+        [f"T{i + 1:06d}" for i in range(int(number.max()) + 1 if number.size else 0)], dtype=object
+    )
+    track_id = np.where(number >= 0, names[np.maximum(number, 0)] if names.size else "", "")
+    assignments = pd.DataFrame({"det_id": detections["det_id"].to_numpy(), "track_id": track_id})
+
+    rows = np.flatnonzero(number >= 0)
+    traj = pd.DataFrame(
+        {
+            "track_id": track_id[rows],
+            "number": number[rows],
+            "t": features["t_on"].to_numpy()[rows],
+            "x_m": position[rows],
+            "lane": lane[rows],
+            "speed_mps": speed[rows],
+        }
+    ).sort_values(["number", "t", "x_m"], kind="stable")
+    grouped = traj.groupby("number", sort=True)
+    tracks = grouped.agg(
+        track_id=("track_id", "first"),
+        t_start=("t", "first"),
+        t_end=("t", "last"),
+        x_start_m=("x_m", "first"),
+        x_end_m=("x_m", "last"),
+        n_detections=("t", "size"),
+        speed=("speed_mps", "mean"),
+    )
+    tracks["lane_changes"] = grouped["lane"].agg(lambda s: int((s.diff().fillna(0) != 0).sum()))
+    duration = tracks["t_end"] - tracks["t_start"]
+    travelled = tracks["x_end_m"] - tracks["x_start_m"]
+    tracks["mean_speed_mps"] = np.where(
+        duration > 0.5, travelled / duration.clip(lower=0.5), tracks["speed"]
+    )
+    tracks = tracks.drop(columns="speed").reset_index(drop=True)
+    tracks = tracks[
+        [
+            "track_id",
+            "t_start",
+            "t_end",
+            "x_start_m",
+            "x_end_m",
+            "n_detections",
+            "mean_speed_mps",
+            "lane_changes",
+        ]
+    ]
+    trajectories = traj.drop(columns="number").reset_index(drop=True)
+    return Result(assignments=assignments, tracks=tracks, trajectories=trajectories)
+
+
+def summarise(result: Result) -> dict:
+    """Headline figures of a result: vehicles (tracks with ≥ 3 detections), tracks, false
+    detections, mean speed (m/s, over those vehicles) and vehicles per lane (their most
+    frequent lane)."""
+    tracks = result.tracks
+    vehicles = tracks[tracks["n_detections"] >= 3]
+    traj = result.trajectories
+    main_lane = (
+        traj[traj["track_id"].isin(vehicles["track_id"])]
+        .groupby("track_id")["lane"]
+        .agg(lambda s: int(s.mode().iloc[0]))
+    )
+    return {
+        "vehicles": len(vehicles),
+        "tracks": len(tracks),
+        "false_detections": int((result.assignments["track_id"] == "").sum()),
+        "mean_speed_mps": float(vehicles["mean_speed_mps"].mean()) if len(vehicles) else None,
+        "vehicles_per_lane": {
+            int(k): int(v) for k, v in main_lane.value_counts().sort_index().items()
+        },
+    }
