@@ -46,6 +46,63 @@ def _cmd_evaluate(args) -> int:
     return EXIT_OK
 
 
+def _cmd_simulate(args) -> int:
+    from flowtrack import simulate, units
+
+    if args.print_config:
+        settings = {"scenario": args.scenario} if args.scenario else {}
+        print(simulate.config_text(simulate.build_config(settings)), end="")
+        return EXIT_OK
+    if args.output is None:
+        raise BadInput("-o/--output DIR is required (unless --print-config)")
+    settings: dict = {}
+    try:
+        if args.config:
+            settings = simulate.read_config_file(args.config)
+        given = {
+            "scenario": args.scenario,
+            "seed": args.seed,
+            "duration_s": None if args.duration is None else units.duration_s(args.duration),
+            "trajectories": None if args.trajectories is None else str(args.trajectories),
+        }
+        road = {
+            "n_lanes": args.lanes,
+            "length_m": None if args.length is None else units.distance_m(args.length),
+        }
+        layout = {
+            "spacing_m": None if args.spacing is None else units.distance_m(args.spacing),
+            "stagger_m": None if args.stagger is None else units.distance_m(args.stagger),
+        }
+        given = {k: v for k, v in given.items() if v is not None}
+        for name, section in (("road", road), ("layout", layout)):
+            section = {k: v for k, v in section.items() if v is not None}
+            if section:
+                given[name] = section
+        if args.demand is not None:
+            given["traffic"] = {"demand_veh_h_lane": args.demand}
+        if args.trajectories is not None and (args.lanes is not None or args.length):
+            raise BadInput("--lanes and --length come from the --trajectories file")
+        config = simulate.build_config(simulate._deep_merge(settings, given))
+    except (ValueError, simulate.ConfigError) as exc:
+        raise BadInput(str(exc)) from exc
+    sim = simulate.simulate(config)
+    paths = sim.write(args.output)
+    if args.plot:
+        from flowtrack.plot import save_time_space
+
+        paths.append(
+            save_time_space(
+                Path(args.output) / "time_space.png",
+                sim.truth.trajectories,
+                title=f"truth, scenario {config.scenario}, seed {config.seed}",
+            )
+        )
+    report = simulate.summary(sim)
+    report["written"] = [str(p) for p in paths]
+    print(json.dumps(report, indent=2))
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------- parser
 
 
@@ -88,6 +145,46 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(run=_cmd_evaluate)
+
+    p = sub.add_parser(
+        "simulate",
+        help="simulate a road with magnetic sensors and write a case with ground truth",
+        description="Simulate traffic (IDM car-following, MOBIL lane changes) on a straight "
+        "road, or read external trajectories, lay magnetic sensors on every lane line and "
+        "write the case: sensors.csv, detections.csv, truth_detections.csv, "
+        "truth_vehicles.csv, truth_trajectories.csv and simulation.toml (the full "
+        "configuration). Durations accept 60s, 10min, 1h or plain seconds; distances 15m, "
+        "1.6km or plain metres. Options override the config file, which overrides the "
+        "scenario's preset. Prints a JSON summary.",
+    )
+    p.add_argument("-o", "--output", type=Path, help="case folder to write")
+    p.add_argument(
+        "--scenario",
+        choices=("free", "dense", "stopgo"),
+        help="traffic preset: free (1,500 veh/h/lane), dense (1,900, at capacity), stopgo "
+        "(1,500 with a recurring lane closure: stop-and-go waves); default free",
+    )
+    p.add_argument("--duration", help="recorded time (default 10min; external: whole file)")
+    p.add_argument("--seed", type=int, help="random seed (default 0)")
+    p.add_argument("--lanes", type=int, help="number of lanes (default 2)")
+    p.add_argument("--length", help="road length (default 1.6km)")
+    p.add_argument("--spacing", help="sensor spacing along a line (default 15m)")
+    p.add_argument("--stagger", help="shift of every other line (default 0m)")
+    p.add_argument("--demand", type=float, help="arrivals, veh/h/lane (default: the scenario's)")
+    p.add_argument(
+        "--trajectories",
+        type=Path,
+        help="drive the sensors with external trajectories: NGSIM-style CSV or SUMO FCD "
+        "(XML or CSV); see flowtrack.external for the columns",
+    )
+    p.add_argument("--config", type=Path, help="TOML or YAML file of settings")
+    p.add_argument(
+        "--print-config",
+        action="store_true",
+        help="print the full configuration (defaults of --scenario) with units and sources",
+    )
+    p.add_argument("--plot", action="store_true", help="also write time_space.png (truth)")
+    p.set_defaults(run=_cmd_simulate)
     return parser
 
 

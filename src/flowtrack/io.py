@@ -500,3 +500,38 @@ def write_result(folder, result: Result, *, suffix: str = ".csv") -> list[Path]:
         extra = [c for c in frame.columns if c not in columns]
         tables[Path(folder) / f"{name}{suffix}"] = frame[list(columns) + extra]
     return write_tables(tables)
+
+
+# --------------------------------------------------------------------------- whole cases
+
+
+@dataclass(frozen=True)
+class Case:
+    """A case folder: the layout, the detections and (when present) the ground truth."""
+
+    sensors: pd.DataFrame
+    detections: pd.DataFrame
+    truth: Truth | None
+
+
+def write_case(
+    folder, sensors: pd.DataFrame, detections: pd.DataFrame, truth: Truth | None = None
+) -> list[Path]:
+    """Write ``sensors``, ``detections`` and the ``truth_*`` tables into ``folder`` at once
+    (all of them are replaced or none is; see :func:`write_tables`)."""
+    folder = Path(folder)
+    tables = {folder / "sensors.csv": sensors, folder / "detections.csv": detections}
+    if truth is not None:
+        tables[folder / "truth_detections.csv"] = truth.detections
+        tables[folder / "truth_vehicles.csv"] = truth.vehicles
+        if truth.trajectories is not None:
+            tables[folder / "truth_trajectories.csv"] = truth.trajectories
+    return write_tables(tables)
+
+
+def read_case(folder) -> Case:
+    """Read and validate a case folder; ``truth`` is ``None`` when it has no truth tables."""
+    sensors = read_sensors(find_table(folder, "sensors"))
+    detections = read_detections(find_table(folder, "detections"), sensors)
+    has_truth = find_table(folder, "truth_detections", required=False) is not None
+    return Case(sensors, detections, read_truth(folder) if has_truth else None)

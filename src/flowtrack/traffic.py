@@ -38,18 +38,31 @@ class VehicleClass:
     """
 
     share: float
+    """Share of arrivals (shares are normalised over the classes)."""
     length_m: float
+    """Mean length, m."""
     length_sd_m: float
+    """Spread of length, m."""
     length_min_m: float
+    """Shortest, m."""
     length_max_m: float
+    """Longest, m."""
     width_m: float
+    """Width, m."""
     desired_speed_mps: float
+    """Mean IDM desired speed v0, m/s."""
     desired_speed_sd_mps: float
+    """Spread of v0 between drivers, m/s."""
     accel_mps2: float
+    """IDM maximum acceleration a, m/s²."""
     decel_mps2: float
+    """IDM comfortable deceleration b, m/s²."""
     time_gap_s: float
+    """Mean IDM time gap T, s."""
     time_gap_sd_s: float
+    """Spread of T between drivers, s."""
     min_gap_m: float
+    """IDM jam gap s0, m."""
 
 
 def default_classes() -> dict[str, VehicleClass]:
@@ -78,8 +91,11 @@ class Road:
     """A straight road: ``n_lanes`` lanes of ``lane_width_m`` over ``length_m`` metres."""
 
     n_lanes: int = 2
+    """Lanes (issue 3: 2)."""
     lane_width_m: float = 3.5
+    """Lane width, m (the paper's road: 3.5 m)."""
     length_m: float = 1600.0
+    """Length covered by sensors, m (issue 3: 1.6 km; the paper's road test: 1.64 km)."""
 
     def lane_centre_m(self, lane):
         """Lateral position (m) of the centre of ``lane``."""
@@ -95,11 +111,17 @@ class Closure:
     """
 
     lane: int = 0
+    """Blocked lane (0 = rightmost)."""
     x_start_m: float = 1200.0
+    """Start of the blocked stretch (where vehicles stop), m."""
     x_end_m: float = 1300.0
+    """End of the blocked stretch, m."""
     t_start_s: float = 60.0
+    """Blocked from this time, s."""
     t_end_s: float = 1800.0
+    """Until this time, s."""
     repeat_s: float = 0.0
+    """Period of a recurring blockage, s (0 = once)."""
 
     def active(self, t: float) -> bool:
         """Whether the lane is blocked at time ``t`` (s)."""
@@ -377,8 +399,8 @@ class _Simulator:
         self._insert(t)
         n = self.id.size
         if n:
-            ent_v, ent_lane, lead, foll, ghost = self._entries()
-            acc = self._accelerations(ent_v, lead, ghost)
+            ent_v, ent_lane, lead, foll, ghost, ghost_lead = self._entries()
+            acc = self._accelerations(ent_v, lead, ghost, ghost_lead)
             self._lane_changes(k, t, ent_v, ent_lane, lead, foll, acc)
             self._advance(acc, t)
         # Recording starts one step before the clock's zero (see Traffic).
@@ -467,18 +489,25 @@ class _Simulator:
         order = np.lexsort((x_all[ent_v], ent_lane))
         ent_v, ent_lane, ghost = ent_v[order], ent_lane[order], ghost[order]
         m = ent_v.size
-        same_next = np.zeros(m, dtype=bool)
-        same_next[:-1] = ent_lane[1:] == ent_lane[:-1]
-        lead = np.where(same_next, np.arange(1, m + 1), -1)
-        foll = np.full(m, -1)
-        foll[1:] = np.where(same_next[:-1], np.arange(m - 1), -1)
+        # Leaders and followers among real entries: a ghost sits in the lane beside its
+        # vehicle and may overlap a real vehicle's body, so it never hides one.
+        real = np.flatnonzero(~ghost)
+        nxt = np.searchsorted(real, np.arange(m), side="right")
+        lead = np.where(nxt < real.size, real[np.minimum(nxt, real.size - 1)], -1)
+        lead = np.where((lead >= 0) & (ent_lane[np.maximum(lead, 0)] == ent_lane), lead, -1)
+        prv = np.searchsorted(real, np.arange(m), side="left") - 1
+        foll = np.where(prv >= 0, real[np.maximum(prv, 0)], -1)
+        foll = np.where((foll >= 0) & (ent_lane[np.maximum(foll, 0)] == ent_lane), foll, -1)
+        # The nearest ghost ahead, if it comes before the real leader.
+        ghost_lead = np.full(m, -1)
+        ghost_lead[:-1] = np.where(ghost[1:] & (ent_lane[1:] == ent_lane[:-1]), np.arange(1, m), -1)
         if self.closure_on and self.exempt.any():
             # Exempt vehicles look through the obstacle to the vehicle beyond it.
             obstacle = np.flatnonzero(ent_v == n)[0]
             skip = (lead == obstacle) & (ent_v < n)
             skip &= self.exempt[np.minimum(ent_v, n - 1)]
             lead[skip] = lead[obstacle]
-        return ent_v, ent_lane, lead, foll, ghost
+        return ent_v, ent_lane, lead, foll, ghost, ghost_lead
 
     def _x_all(self):
         """Front positions with one more slot: the obstacle (index ``n``), inf when none."""
@@ -495,24 +524,26 @@ class _Simulator:
         v_all = np.append(self.v, 0.0)
         return has, lv, x_all[lv] - length_all[lv], v_all[lv]
 
-    def _accelerations(self, ent_v, lead, ghost):
+    def _accelerations(self, ent_v, lead, ghost, ghost_lead):
         n = self.id.size
         is_vehicle = (ent_v < n) & ~ghost
         ev = np.where(is_vehicle, ent_v, 0)
-        while True:
-            has, _, rear, v_lead = self._leader_state(ent_v, lead)
-            gap = np.where(has, rear - self.x[ev], np.inf)
-            acc_e = self._idm(ev, gap, np.where(has, v_lead, self.v[ev]))
-            # A driver yields to a merging ghost only if that needs no more than its
-            # comfortable braking; otherwise it looks through the ghost.
-            through = has & ghost[np.maximum(lead, 0)] & (acc_e < -self.p("b")[ev])
-            if not through.any():
-                break
-            lead = np.where(through, lead[np.maximum(lead, 0)], lead)
+        acc_e = self._follow(ev, ent_v, lead)
+        # A driver yields to a merging ghost only where that needs no more than its
+        # comfortable braking.
+        acc_g = self._follow(ev, ent_v, ghost_lead)
+        yields = (ghost_lead >= 0) & (acc_g >= -self.p("b")[ev])
+        acc_e = np.where(yields, np.minimum(acc_e, acc_g), acc_e)
         acc_e = np.where(is_vehicle, acc_e, np.inf)
         acc = np.full(n, np.inf)
         np.minimum.at(acc, ev[is_vehicle], acc_e[is_vehicle])
         return acc
+
+    def _follow(self, ev, ent_v, lead):
+        """IDM acceleration of vehicles ``ev`` behind the entries ``lead`` (free road if −1)."""
+        has, _, rear, v_lead = self._leader_state(ent_v, lead)
+        gap = np.where(has, rear - self.x[ev], np.inf)
+        return self._idm(ev, gap, np.where(has, v_lead, self.v[ev]))
 
     def _idm(self, i, gap, v_lead, v=None):
         P = self.params
