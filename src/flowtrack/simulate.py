@@ -345,6 +345,9 @@ class Simulation:
         fd, tmp = tempfile.mkstemp(prefix=".simulation.", suffix=".tmp", dir=folder)
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(config_text(self.config))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; a case file is not
         os.replace(tmp, target)
         return [*paths, target]
 
