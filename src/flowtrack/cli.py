@@ -94,7 +94,11 @@ def _cmd_simulate(args) -> int:
             save_time_space(
                 Path(args.output) / "time_space.png",
                 sim.truth.trajectories,
-                title=f"truth, scenario {config.scenario}, seed {config.seed}",
+                title=(
+                    f"truth of {Path(config.trajectories).name}"
+                    if config.trajectories
+                    else f"truth, scenario {config.scenario}, seed {config.seed}"
+                ),
             )
         )
     report = simulate.summary(sim)

@@ -229,7 +229,7 @@ def idm_acceleration(v, gap_m, v_lead, v0, time_gap, a, b, s0, delta=4.0):
     return a * (1.0 - (v / v0) ** delta - interaction)
 
 
-def _min_jerk(tau):
+def min_jerk(tau):
     """Minimum-jerk lateral profile: 0 → 1 over ``tau`` ∈ [0, 1] with zero end rates."""
     tau = np.clip(tau, 0.0, 1.0)
     return tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
@@ -706,7 +706,7 @@ class _Simulator:
         road = self.road
         y0 = road.lane_centre_m(self.lane_from)
         y1 = road.lane_centre_m(self.lane_to)
-        frac = _min_jerk((t - self.lc_t0) / self.lc_dur)
+        frac = min_jerk((t - self.lc_t0) / self.lc_dur)
         frac = np.where(self.lane_to != self.lane_from, frac, 0.0)
         offset = self.cfg.lateral_sd_m * self.p("offset")
         return y0 + (y1 - y0) * frac + offset
