@@ -20,6 +20,7 @@ import inspect
 import json
 import os
 import tempfile
+import time
 import tomllib
 import types
 import typing
@@ -328,7 +329,8 @@ class Simulation:
     tables, exactly as :meth:`write` writes them and :func:`flowtrack.io.read_case` reads
     them back. ``traffic`` holds the trajectories at the simulation step (integer vehicle
     ids; ``None`` for external trajectories), ``passes`` every vehicle–sensor pass the sensor
-    model considered (see :class:`flowtrack.sensing.Detections`).
+    model considered (see :class:`flowtrack.sensing.Detections`), ``timings_s`` the wall
+    time of each stage (``traffic``, ``sensing``, ``truth``), seconds.
     """
 
     config: SimulationConfig
@@ -337,6 +339,7 @@ class Simulation:
     truth: io.Truth
     traffic: Traffic | None
     passes: pd.DataFrame
+    timings_s: dict = field(default_factory=dict)
 
     def write(self, folder) -> list[Path]:
         """Write the case into ``folder`` (all tables or none) plus ``simulation.toml``."""
@@ -374,6 +377,8 @@ def simulate(config: SimulationConfig | None = None, **settings) -> Simulation:
         cfg = build_config(_deep_merge(_as_dict(config), settings))
     else:
         cfg = config
+    clock = time.perf_counter()
+    timings = {}
     if cfg.trajectories:
         from flowtrack.external import read_trajectories
 
@@ -398,18 +403,21 @@ def simulate(config: SimulationConfig | None = None, **settings) -> Simulation:
         trajectories, vehicles = traffic.trajectories, traffic.vehicles
         n_lanes, x_from, x_to = cfg.road.n_lanes, 0.0, cfg.road.length_m
         raw = trajectories
+    timings["traffic"] = time.perf_counter() - clock
     sensors = build_layout(n_lanes, cfg.road.lane_width_m, x_from, x_to, cfg.layout, cfg.seed)
     sorted_tr = prepare(raw)
     det = detect(
         sorted_tr, vehicles, sensors, cfg.sensing, t_from=0.0, t_to=duration, seed=cfg.seed
     )
+    timings["sensing"] = time.perf_counter() - clock - timings["traffic"]
     truth = _truth(sorted_tr, vehicles, det, cfg, duration, x_from, x_to, traffic is not None)
     detections = det.detections.assign(
         t_on=det.detections["t_on"].round(4),
         t_off=det.detections["t_off"].round(4),
         strength_nT=det.detections["strength_nT"].round(1),
     )
-    return Simulation(cfg, sensors, detections, truth, traffic, det.passes)
+    timings["truth"] = time.perf_counter() - clock - timings["traffic"] - timings["sensing"]
+    return Simulation(cfg, sensors, detections, truth, traffic, det.passes, timings)
 
 
 def _truth(tr, vehicles, det, cfg, duration, x_from, x_to, simulated: bool) -> io.Truth:
