@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -63,7 +65,7 @@ def test_ideal_sensors_see_each_vehicle_once_per_near_sensor_at_the_right_times(
     # Keep vehicles in one lane apart so no two events overlap.
     tr, vehicles = straight_vehicles(speeds, lanes, lengths, starts + np.arange(len(cars)) * 0)
     sensors = build_layout(2, 3.5, 0.0, 120.0, LayoutConfig(placement_sd_m=0.0))
-    cfg = IDEAL.__class__(**{**IDEAL.__dict__, "merge_prob_same_side": 0.0})
+    cfg = dataclasses.replace(IDEAL, merge_prob_same_side=0.0)
     out = detect(tr, vehicles, sensors, cfg, t_from=-1e9, t_to=1e9)
     lay = Layout.from_frame(sensors)
     truth = out.detections.merge(out.truth, on="det_id").merge(sensors, on="sensor_id")
@@ -126,7 +128,7 @@ def run(traffic, sensors, cfg):
 
 
 def one_fault(**values):
-    return SensingConfig(**{**SensingConfig().ideal().__dict__, **values})
+    return dataclasses.replace(IDEAL, **values)
 
 
 def test_miss_rate_matches(free_traffic, sensors400):
@@ -219,3 +221,18 @@ def test_switching_one_fault_off_keeps_the_others(free_traffic, sensors400):
     assert len(common) >= 0.98 * len(ka)
     assert np.allclose(common["t_on"], common["t_on_b"])
     assert (common["side"] == common["side_b"]).all()
+
+
+def test_clock_offsets_hold_between_polls_with_outliers(free_traffic, sensors400):
+    base = run(free_traffic, sensors400, IDEAL)
+    clock = run(free_traffic, sensors400, one_fault(clock_sd_s=0.001, clock_outlier_rate=0.2))
+    m = base.detections.merge(base.truth).merge(
+        clock.detections.merge(clock.truth), on=["sensor_id", "vehicle_id"], suffixes=("", "_c")
+    )
+    m["offset"] = (m["t_on_c"] - m["t_on"]).round(6)
+    outliers = (m["offset"].abs() >= 0.05).mean()
+    assert 0.1 < outliers < 0.3
+    assert m["offset"].abs().max() <= 0.2 + 1e-6
+    # 600 s hold at most 600/64 + 1 polls: few distinct offsets per sensor.
+    distinct = m.groupby("sensor_id")["offset"].nunique()
+    assert distinct.max() <= 11
