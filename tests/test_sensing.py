@@ -236,3 +236,33 @@ def test_clock_offsets_hold_between_polls_with_outliers(free_traffic, sensors400
     # 600 s hold at most 600/64 + 1 polls: few distinct offsets per sensor.
     distinct = m.groupby("sensor_id")["offset"].nunique()
     assert distinct.max() <= 11
+
+
+def test_ideal_sensors_on_simulated_traffic_match_each_trajectory(free_traffic, sensors400):
+    cfg = dataclasses.replace(IDEAL, merge_prob_same_side=0.0)
+    out = run(free_traffic, sensors400, cfg)
+    det = out.detections.merge(out.truth).merge(sensors400, on="sensor_id")
+    assert (det["kind"] == "vehicle").all()
+    tr = free_traffic.trajectories
+    length = free_traffic.vehicles.set_index("vehicle_id")["length_m"]
+    checked = 0
+    for vid in free_traffic.vehicles["vehicle_id"].to_numpy()[::7]:
+        one = tr[tr["vehicle_id"] == vid]
+        t, x = one["t"].to_numpy(), one["x_m"].to_numpy()
+        xs = sensors400["x_m"].to_numpy()
+        on = np.interp(xs - 0.5, x, t, left=np.nan, right=np.nan)
+        off = np.interp(xs + 1.5 + length[vid], x, t, left=np.nan, right=np.nan)
+        mid = np.interp(xs + 0.5 * length[vid], x, t, left=np.nan, right=np.nan)
+        lane = one["lane"].to_numpy()[np.clip(np.searchsorted(t, mid - 0.05), 0, len(t) - 1)]
+        line = sensors400["line"].to_numpy()
+        near = ((line == lane) | (line == lane + 1)) & (on >= 0) & (off <= 600)
+        near &= np.isfinite(on) & np.isfinite(off)
+        mine = det[det["vehicle_id"] == vid].sort_values("t_on")
+        expect = np.sort(on[near])
+        assert len(mine) == near.sum()
+        assert np.allclose(mine["t_on"].to_numpy(), expect, atol=1e-6)
+        assert np.allclose(np.sort(mine["t_off"].to_numpy()), np.sort(off[near]), atol=1e-6)
+        # Passing order: along the road.
+        assert np.all(np.diff(mine.sort_values("t_on")["x_m"].to_numpy()) >= 0)
+        checked += len(mine)
+    assert checked > 1000

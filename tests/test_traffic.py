@@ -45,7 +45,7 @@ def test_free_flow_has_no_collisions_and_changes_lanes(free_traffic):
 
 def test_lane_change_moves_laterally_over_its_duration(free_traffic):
     lcs = free_traffic.lane_changes
-    lc = lcs[(lcs["t_start_s"] > 1.0) & (lcs["t_start_s"] < 590.0)].iloc[0]
+    lc = lcs[(lcs["t_start_s"] > 1.0) & (lcs["t_start_s"] < 590.0) & (lcs["x_m"] < 250)].iloc[0]
     tr = free_traffic.trajectories
     one = tr[tr["vehicle_id"] == lc["vehicle_id"]]
     during = one[(one["t"] > lc["t_start_s"]) & (one["t"] < lc["t_start_s"] + lc["duration_s"])]

@@ -82,6 +82,9 @@ def time_space(
     norm = plt.Normalize(0.0, max(vmax, 1e-6))
     cmap = plt.get_cmap("turbo_r")
 
+    # Thinner lines as vehicles crowd a panel, so platoons stay distinguishable.
+    per_lane = max(1, np.unique(ids).size / max(len(lanes), 1))
+    width = float(np.clip(12.0 / np.sqrt(per_lane), 0.15, 0.8))
     fig, axes = plt.subplots(
         len(lanes), 1, figsize=(11, 2.6 * len(lanes) + 1.0), sharex=True, squeeze=False
     )
@@ -108,7 +111,7 @@ def time_space(
         else:
             seg = np.stack([np.c_[t[start], x[start]], np.c_[t[start + 1], x[start + 1]]], axis=1)
             colour = 0.5 * (speed[start] + speed[start + 1])
-        lc = LineCollection(seg, cmap=cmap, norm=norm, linewidths=0.6, rasterized=True)
+        lc = LineCollection(seg, cmap=cmap, norm=norm, linewidths=width, rasterized=True)
         lc.set_array(colour)
         ax.add_collection(lc)
         if points is not None and len(points):

@@ -59,6 +59,9 @@ class LayoutConfig:
     """Shift of every other line along the road, m (0 = sensors abreast)."""
     placement_sd_m: float = 0.2
     """Spread of each sensor's actual position around its nominal one, m (GUESS)."""
+    survey_sd_m: float = 0.1
+    """Error of the surveyed position written to ``sensors.csv`` against the actual one,
+    along the road, m (GUESS; see :func:`surveyed`)."""
 
 
 def build_layout(
@@ -113,6 +116,16 @@ def build_layout(
             "line": line.astype(np.int32),
         }
     )
+
+
+def surveyed(sensors: pd.DataFrame, config: LayoutConfig = LayoutConfig(), seed: int = 0):
+    """The layout as a user would know it: ``x_m`` off by the survey error (m).
+
+    The detection model works on the actual positions (:func:`build_layout`); cases carry
+    these surveyed ones, as a real deployment's sensor table does.
+    """
+    error = stream(seed, "layout.survey").standard_normal(len(sensors)) * config.survey_sd_m
+    return sensors.assign(x_m=np.round(sensors["x_m"].to_numpy() + error, 3))
 
 
 # --------------------------------------------------------------------------- configuration

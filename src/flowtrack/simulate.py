@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 
 from flowtrack import io
-from flowtrack.sensing import LayoutConfig, SensingConfig, build_layout, detect
+from flowtrack.sensing import LayoutConfig, SensingConfig, build_layout, detect, surveyed
 from flowtrack.traffic import Closure, Road, Traffic, TrafficConfig, VehicleClass, simulate_traffic
 from flowtrack.trajectories import prepare, resample
 
@@ -330,7 +330,8 @@ class Simulation:
     them back. ``traffic`` holds the trajectories at the simulation step (integer vehicle
     ids; ``None`` for external trajectories), ``passes`` every vehicle–sensor pass the sensor
     model considered (see :class:`flowtrack.sensing.Detections`), ``timings_s`` the wall
-    time of each stage (``traffic``, ``sensing``, ``truth``), seconds.
+    time of each stage (``traffic``, ``sensing``, ``truth``), seconds. ``sensors`` holds the
+    surveyed positions (what a user knows); ``actual_sensors`` where they really are.
     """
 
     config: SimulationConfig
@@ -340,6 +341,7 @@ class Simulation:
     traffic: Traffic | None
     passes: pd.DataFrame
     timings_s: dict = field(default_factory=dict)
+    actual_sensors: pd.DataFrame | None = None
 
     def write(self, folder) -> list[Path]:
         """Write the case into ``folder`` (all tables or none) plus ``simulation.toml``."""
@@ -417,7 +419,8 @@ def simulate(config: SimulationConfig | None = None, **settings) -> Simulation:
         strength_nT=det.detections["strength_nT"].round(1),
     )
     timings["truth"] = time.perf_counter() - clock - timings["traffic"] - timings["sensing"]
-    return Simulation(cfg, sensors, detections, truth, traffic, det.passes, timings)
+    reported = surveyed(sensors, cfg.layout, cfg.seed)
+    return Simulation(cfg, reported, detections, truth, traffic, det.passes, timings, sensors)
 
 
 def _truth(tr, vehicles, det, cfg, duration, x_from, x_to, simulated: bool) -> io.Truth:

@@ -158,9 +158,10 @@ class TrafficConfig:
     """An arrival enters when its gap exceeds s0 + factor·v·T (GUESS); else it waits."""
     accel_exponent: float = 4.0
     """IDM δ (sensing.md)."""
-    politeness: float = 0.25
-    """MOBIL p (sensing.md: 0–0.5)."""
-    lc_threshold_mps2: float = 0.15
+    politeness: float = 0.1
+    """MOBIL p (sensing.md: 0–0.5; the low end gives ~0.27 lane changes per vehicle·km at
+    1,500 veh/h/lane, near the 0.3–0.5 observed)."""
+    lc_threshold_mps2: float = 0.1
     """MOBIL Δa_th (sensing.md: 0.1–0.2 m/s²)."""
     keep_right_bias_mps2: float = 0.2
     """MOBIL keep-right bias (sensing.md: 0.2 m/s²)."""
