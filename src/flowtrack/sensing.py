@@ -381,10 +381,8 @@ def detect(
     logit = logit + cfg.far_signature_exponent * cfg.signature_sigma * z_sig
     p_far_vehicle = np.where(p_far_class > 0, 1.0 / (1.0 + np.exp(-logit)), 0.0)
     n_dip = np.array([cfg.n_dipoles.get(v, 2) for v in vtype], dtype=np.int64)
-    ref_length = pd.Series(length).groupby(vtype).transform("mean").to_numpy()
-    reference = peak_field(
-        np.full(n_v, 1.75), ref_length, n_dip, cfg.dipole_height_m, cfg.crossover_m
-    )
+    # The signature is the vehicle's own peak at 1.75 m; the dipole array shapes the rest.
+    reference = peak_field(np.full(n_v, 1.75), length, n_dip, cfg.dipole_height_m, cfg.crossover_m)
 
     # Passes: every vehicle × every sensor whose position lies within the vehicle's span.
     s_order = np.argsort(layout.x_m, kind="stable")
