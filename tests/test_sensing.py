@@ -62,8 +62,8 @@ def straight_vehicles(speeds, lanes, lengths, starts, dt=0.1, t_end=40.0):
 )
 def test_ideal_sensors_see_each_vehicle_once_per_near_sensor_at_the_right_times(cars):
     speeds, lanes, lengths, starts = (np.array(c) for c in zip(*cars, strict=True))
-    # Keep vehicles in one lane apart so no two events overlap.
-    tr, vehicles = straight_vehicles(speeds, lanes, lengths, starts + np.arange(len(cars)) * 0)
+    # Vehicles may overlap (no car-following here); unmerged events keep them apart.
+    tr, vehicles = straight_vehicles(speeds, lanes, lengths, starts)
     sensors = build_layout(2, 3.5, 0.0, 120.0, LayoutConfig(placement_sd_m=0.0))
     cfg = dataclasses.replace(IDEAL, merge_prob_same_side=0.0)
     out = detect(tr, vehicles, sensors, cfg, t_from=-1e9, t_to=1e9)

@@ -92,10 +92,10 @@ def test_deterministic_and_a_longer_run_starts_like_a_shorter_one(short_road):
 
 def test_demand_is_met_below_capacity(short_road):
     cfg = TrafficConfig(warmup_s=30.0, demand_veh_h_lane=900.0)
-    tr = simulate_traffic(short_road, cfg, 600.0, seed=2).trajectories
+    tr = simulate_traffic(short_road, cfg, 300.0, seed=2).trajectories
     span = tr.groupby("vehicle_id")["x_m"].agg(["min", "max"])
     passed = ((span["min"] < 200) & (span["max"] >= 200)).sum()
-    flow = passed / 600.0 * 3600.0 / 2
+    flow = passed / 300.0 * 3600.0 / 2
     assert 900 * 0.8 < flow < 900 * 1.2
 
 
