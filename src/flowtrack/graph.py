@@ -1,0 +1,697 @@
+r"""The time-space graph of a set of detections, as a min-cost circulation.
+
+Construction
+------------
+Nodes. Node 0 is the source, node 1 the sink; detection ``i`` (its row in the input) is split
+into an *in* node ``2 + 2 i`` and an *out* node ``3 + 2 i``.
+
+Edges, in this order (so that the first ``3 n`` edges are addressed by detection index):
+
+- ``DETECTION`` ``in_i → out_i``, capacity 1, cost 0: each detection is in at most one
+  vehicle. Calling a detection real is rewarded on the edge that enters it, whose score is a
+  log ratio against the detection being false (:mod:`flowtrack.costs`).
+- ``ENTRY`` ``source → in_i`` (edges ``n .. 2n−1``), cost ``−costs.entry_loglik``: the better of
+  a track that starts at the road's start or the window's start, after the sensors of its lane
+  it would have passed inside the window went undetected, and a track that starts anywhere
+  (a break, ``p_break``).
+- ``EXIT`` ``out_i → sink`` (edges ``2n .. 3n−1``), cost ``−costs.exit_loglik``, the same at the
+  road's end and the window's end.
+- ``LINK`` ``out_i → in_j``: detection ``j`` can follow ``i`` in one vehicle. Along each lane's
+  sensor sequence (:meth:`Layout.lane_sensors`, both lines bounding the lane ordered by
+  ``(x, line)``), from every sensor to the next ``max_skip + 1`` sensors; a hop over ``k``
+  sensors carries ``k`` missed detections (``k · log p_l`` in the score). The sequence holds the
+  next cross-section and the other line of the same lane, for co-located and staggered lines
+  alike. An inner line belongs to two lanes' sequences; a pair of its sensors reached through
+  both keeps the smaller miss count, and the lane term of the score (the source's side reading
+  against the target's) decides which lane the vehicle is in.
+- ``LANE_CHANGE`` ``out_i → in_j`` from a sensor on one lane's outer line to the other outer
+  line of the adjacent lane (line ``k`` to ``k + 2`` and back): a vehicle that changed lanes
+  while the shared line missed it. Its miss count is the shared-line sensors passed (strictly
+  between the two in ``(x, line)`` order) plus the fewer of the source line's and target
+  line's sensors strictly between them in ``x`` — the misses of crossing just after the source
+  or just before the target, exact for evenly spaced lines. Changes seen by the shared line
+  are ``LINK`` edges through it.
+- ``RETURN`` ``sink → source``, the last edge, capacity ``n``, cost 0. It closes every track into
+  a cycle, so the solver picks the number of vehicles: a track is taken when its cycle has a
+  negative cost. No flow amount is guessed, and a track whose best path has positive cost is
+  simply not taken.
+
+Every link goes from a lower to a higher sensor rank in ``(x, line)`` order, so the graph
+without the return arc is acyclic: a circulation decomposes into source → sink tracks only,
+and two co-located detections can never form a phantom loop. A link is admitted only when
+``dt`` is inside :func:`costs.travel_time_bounds` (speed 0.3–45 m/s; for a zero-length hop
+between two lines of one cross-section, ±4 timing sigmas either way).
+
+Missing detections. The paper's one missed-detection node per sensor, of unlimited capacity,
+lets two vehicles entering it leave with their identities swapped, and its outgoing costs
+cannot depend on who came in. Here a miss is not a node: a skip edge joins the two detections
+directly and its cost is computed from that pair. Every node but the source and the sink
+carries at most one unit (capacity-1 detection arcs), so a track is the unique chain of edges
+through its detections and each edge is priced for the vehicle that uses it.
+
+Pruning, exact. A link ``i → j`` that scores no more than ending a track at ``i`` and starting
+one at ``j`` (``ℓ_link ≤ ℓ_exit(i) + ℓ_entry(j)``) is never in an optimal circulation:
+replacing it by the exit and the entry keeps the flow feasible and costs less. Before scoring,
+the candidate window of target times is cut to where the time term can still beat that bound
+given the largest possible lane, signature and detect terms, and candidates are found with
+:func:`numpy.searchsorted` on each sensor's sorted times — never a loop over pairs.
+
+Predictions. Edge scores come from :func:`costs.link_loglik` with the prediction of a
+:class:`LinkPredictor`; the default :class:`DetectionPrior` predicts from the source detection
+alone (travel time at :func:`features.local_speed`, its own occupancy and strength, its side
+reading's lane distribution). A predictor built from each track's Kalman/RTS state can re-cost
+the same edges (:func:`link_scores`, :meth:`FlowGraph.with_costs`).
+
+Integer costs. The network solvers need integers: ``cost_int = round(cost / 1e-3 nat) · 2¹⁶ +
+h(tail, head)`` with ``h`` a hash of the edge in ``[0, 2¹⁶)``, so ties within the 1e-3 nat
+resolution are broken the same way by every solver and every run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from enum import IntEnum
+from typing import Protocol
+
+import numpy as np
+import pandas as pd
+
+from flowtrack import costs
+from flowtrack.costs import LinkModel
+from flowtrack.features import detection_features, local_speed
+from flowtrack.layout import Layout
+
+SOURCE, SINK = 0, 1
+"""Node ids of the source and the sink."""
+
+COST_RESOLUTION_NATS = 1e-3
+"""Resolution of the integer costs, nats: costs closer than this are ties broken by hash."""
+
+TIE_BREAK_LEVELS = 1 << 16
+"""Integer cost units per resolution step; the tie-breaking hash lies in ``[0, 2¹⁶)``."""
+
+MAX_SKIP_LIMIT = 8
+"""Largest ``max_skip`` accepted (``n_missed`` is stored as int8)."""
+
+_CHUNK = 1 << 20
+
+
+class EdgeKind(IntEnum):
+    """What an edge of a :class:`FlowGraph` stands for."""
+
+    DETECTION = 0
+    ENTRY = 1
+    EXIT = 2
+    LINK = 3
+    LANE_CHANGE = 4
+    RETURN = 5
+
+
+# --------------------------------------------------------------------------- predictions
+
+
+class LinkPredictor(Protocol):
+    """What is predicted about the vehicle leaving a source detection (see :class:`DetectionPrior`).
+
+    ``source`` arguments are detection indices (rows of the features).
+    """
+
+    speed_mps: np.ndarray
+    """Speed at each detection, m/s: how far a vehicle gets between a window edge and it."""
+
+    def travel(self, source: np.ndarray, dx_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted travel time (s) over ``dx_m`` metres from ``source`` and its variance (s²)."""
+
+    def lane_prob(self, source: np.ndarray) -> np.ndarray:
+        """Lane distribution at ``source``, shape (n, n_lanes)."""
+
+    def signature(
+        self, source: np.ndarray, same_line: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Predicted log occupancy, its variance, log strength and its variance at the target."""
+
+
+class DetectionPrior:
+    """Predictions from the source detection alone, before any track is known.
+
+    Travel time at the local traffic speed (:func:`features.local_speed` of the occupancy
+    speeds) with the model's ``speed_cv``; occupancy and strength as the source's own (the
+    source's timing quantisation added to the occupancy variance); the lane distribution of
+    the source's line and side reading (:func:`costs.detection_lane_prob`).
+
+    Parameters
+    ----------
+    features : DataFrame
+        :func:`features.detection_features` of the detections.
+    layout : Layout
+    model : LinkModel
+    speed_mps : array, optional
+        Speed prior per detection (m/s); :func:`features.local_speed` if omitted.
+    """
+
+    def __init__(self, features: pd.DataFrame, layout: Layout, model: LinkModel, speed_mps=None):
+        self.model = model
+        if speed_mps is None:
+            speed_mps = local_speed(features, v_min_mps=model.v_min_mps, v_max_mps=model.v_max_mps)
+        self.speed_mps = np.asarray(speed_mps, dtype=float)
+        self._log_occ = np.log(features["occupancy_s"].to_numpy(dtype=float))
+        self._occ_var = 2.0 * model.sigma_time_s**2 / features["occupancy_s"].to_numpy(float) ** 2
+        self._log_strength = features["log_strength"].to_numpy(dtype=float)
+        self._lane_prob = costs.detection_lane_prob(
+            model, layout, features["line"].to_numpy(), features["side"].to_numpy()
+        )
+
+    def travel(self, source, dx_m):
+        """Travel time (s) over ``dx_m`` at the source's local speed, and its variance (s²)."""
+        return costs.travel_prediction(self.model, dx_m, self.speed_mps[source])
+
+    def lane_prob(self, source):
+        """The source's side-reading lane distribution, (n, n_lanes)."""
+        return self._lane_prob[source]
+
+    def signature(self, source, same_line):
+        """The source's log occupancy and log strength (the same at the target), variances."""
+        zero = np.zeros(np.shape(source))
+        return self._log_occ[source], self._occ_var[source], self._log_strength[source], zero
+
+
+def link_scores(
+    model: LinkModel,
+    features: pd.DataFrame,
+    predictor: LinkPredictor,
+    source: np.ndarray,
+    target: np.ndarray,
+    n_missed: np.ndarray,
+) -> pd.DataFrame:
+    """Score of each candidate link ``source[e] → target[e]`` (nats, :func:`costs.link_loglik`).
+
+    Parameters
+    ----------
+    features : DataFrame
+        :func:`features.detection_features`; ``source``/``target`` index its rows.
+    predictor : LinkPredictor
+    n_missed : array of int
+        Sensors missed between the two detections.
+
+    Returns
+    -------
+    DataFrame
+        The columns of :func:`costs.link_loglik`, one row per link.
+    """
+    x = features["x_m"].to_numpy()
+    line = features["line"].to_numpy()
+    t_on = features["t_on"].to_numpy()
+    dx = x[target] - x[source]
+    same_line = line[source] == line[target]
+    mean, var = predictor.travel(source, dx)
+    log_occ, occ_var, log_strength, strength_var = predictor.signature(source, same_line)
+    return costs.link_loglik(
+        model,
+        dt_s=t_on[target] - t_on[source],
+        mean_s=mean,
+        var_s2=var,
+        source_lane_prob=predictor.lane_prob(source),
+        line=line[target],
+        side=features["side"].to_numpy()[target],
+        dx_m=dx,
+        n_missed=n_missed,
+        occupancy_s=features["occupancy_s"].to_numpy()[target],
+        predicted_log_occupancy=log_occ,
+        log_strength=features["log_strength"].to_numpy()[target],
+        predicted_log_strength=log_strength,
+        same_line=same_line,
+        occupancy_var=occ_var,
+        strength_var=strength_var,
+    )
+
+
+def _max_signature_loglik(model: LinkModel) -> float:
+    """Upper bound of lane + occupancy + strength terms of any link (nats)."""
+    read = 1.0 - model.p_side_error - model.p_side_unknown
+    lane = np.log(max(1.0, read / (0.5 * (1.0 - model.p_side_unknown))))
+    occ = 0.5 * np.log(max(1.0, model.sigma_log_occupancy_any**2 / model.sigma_log_occupancy**2))
+    tight = min(model.sigma_log_strength_same, model.sigma_log_strength_other)
+    strength = 0.5 * np.log(max(1.0, model.sigma_log_strength_any**2 / tight**2))
+    return float(lane + occ + strength)
+
+
+# --------------------------------------------------------------------------- integer costs
+
+
+def _edge_hash(tail: np.ndarray, head: np.ndarray) -> np.ndarray:
+    """splitmix64 of the edge's end nodes, in ``[0, TIE_BREAK_LEVELS)``."""
+    z = (tail.astype(np.uint64) << np.uint64(32)) | head.astype(np.uint64)
+    z = z + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> np.uint64(31))
+    return (z >> np.uint64(48)).astype(np.int64)
+
+
+def integer_costs(cost: np.ndarray, tail: np.ndarray, head: np.ndarray) -> np.ndarray:
+    """Integer edge costs for the network solvers, int64.
+
+    ``round(cost / COST_RESOLUTION_NATS) · TIE_BREAK_LEVELS + hash(tail, head)``: the hash is
+    below one resolution step, so it only orders solutions whose costs tie at 1e-3 nats, and it
+    orders them the same way in every solver and every run.
+    """
+    steps = np.rint(np.asarray(cost, dtype=float) / COST_RESOLUTION_NATS).astype(np.int64)
+    return steps * TIE_BREAK_LEVELS + _edge_hash(np.asarray(tail), np.asarray(head))
+
+
+# --------------------------------------------------------------------------- the graph
+
+
+@dataclass(frozen=True)
+class FlowGraph:
+    """The time-space graph as plain arrays (see the module docstring for its construction).
+
+    Attributes
+    ----------
+    n_detections : int
+        Detections ``n``; node ``2 + 2 i`` is detection ``i``'s in node, ``3 + 2 i`` its out node.
+    tail, head : int32 arrays (n_edges,)
+        Edge end nodes.
+    capacity : int32 array (n_edges,)
+    cost : float64 array (n_edges,)
+        Edge cost, nats (``−loglik``).
+    cost_int : int64 array (n_edges,)
+        :func:`integer_costs` of ``cost``, what the solvers minimise.
+    kind : int8 array (n_edges,)
+        :class:`EdgeKind` of each edge.
+    n_missed : int8 array (n_edges,)
+        Sensors missed on the edge (links: between the detections; entries: before the first
+        detection; exits: after the last one).
+    target_lane : int8 array (n_edges,)
+        Lane the vehicle is in at a link's target (−1 for other edges).
+    window : (float, float)
+        Start and end of the time window, s.
+    max_skip : int
+        Most sensors a link may skip.
+    """
+
+    n_detections: int
+    tail: np.ndarray
+    head: np.ndarray
+    capacity: np.ndarray
+    cost: np.ndarray
+    cost_int: np.ndarray
+    kind: np.ndarray
+    n_missed: np.ndarray
+    target_lane: np.ndarray
+    window: tuple[float, float]
+    max_skip: int
+
+    @property
+    def n_nodes(self) -> int:
+        return 2 + 2 * self.n_detections
+
+    @property
+    def n_edges(self) -> int:
+        return int(self.tail.size)
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held by the edge arrays, bytes."""
+        arrays = (self.tail, self.head, self.capacity, self.cost, self.cost_int, self.kind)
+        return int(sum(a.nbytes for a in (*arrays, self.n_missed, self.target_lane)))
+
+    def node_detection(self, node: np.ndarray) -> np.ndarray:
+        """Detection of each node (int32), −1 for the source and the sink."""
+        node = np.asarray(node)
+        return np.where(node >= 2, (node - 2) >> 1, -1).astype(np.int32)
+
+    def links(self) -> np.ndarray:
+        """Indices of the ``LINK`` and ``LANE_CHANGE`` edges."""
+        return np.flatnonzero((self.kind == EdgeKind.LINK) | (self.kind == EdgeKind.LANE_CHANGE))
+
+    def with_costs(self, cost: np.ndarray) -> FlowGraph:
+        """The same graph with new edge costs (nats), e.g. links re-scored from track states."""
+        cost = np.asarray(cost, dtype=float)
+        if cost.shape != self.cost.shape:
+            raise ValueError(f"need {self.n_edges} costs, got {cost.shape}")
+        return replace(self, cost=cost, cost_int=integer_costs(cost, self.tail, self.head))
+
+    def summary(self) -> dict[str, int]:
+        """Edge counts per kind and the memory of the arrays (bytes)."""
+        counts = np.bincount(self.kind, minlength=len(EdgeKind))
+        out = {k.name.lower(): int(counts[k]) for k in EdgeKind}
+        return {"nodes": self.n_nodes, "edges": self.n_edges, **out, "bytes": self.nbytes}
+
+
+def _sensor_rank(layout: Layout) -> np.ndarray:
+    """Position of each sensor in the road's ``(x, line)`` order."""
+    order = np.lexsort((layout.line, layout.x_m))
+    rank = np.empty(layout.n_sensors, dtype=np.int64)
+    rank[order] = np.arange(layout.n_sensors)
+    return rank
+
+
+def sensor_pairs(layout: Layout, max_skip: int) -> pd.DataFrame:
+    """Ordered sensor pairs a vehicle can be detected at consecutively.
+
+    Parameters
+    ----------
+    layout : Layout
+    max_skip : int
+        Most sensors missed in between.
+
+    Returns
+    -------
+    DataFrame
+        ``a``, ``b`` (layout rows, int64), ``n_missed`` (int) and ``kind`` (:class:`EdgeKind`
+        ``LINK`` or ``LANE_CHANGE``), one row per pair, sorted by ``(a, b)``. ``rank(a) <
+        rank(b)`` in ``(x, line)`` order always.
+    """
+    rank = _sensor_rank(layout)
+    parts = []
+    for lane in range(layout.n_lanes):
+        seq = layout.lane_sensors(lane)
+        for skip in range(max_skip + 1):
+            a, b = seq[: seq.size - skip - 1], seq[skip + 1 :]
+            parts.append((a, b, np.full(a.size, skip), EdgeKind.LINK))
+    by_rank = np.argsort(rank)
+    line_sorted = layout.line[by_rank]
+    for lane in range(layout.n_lanes - 1):
+        # Outer lines of lanes `lane` and `lane + 1`, and the line they share.
+        lines = {j: by_rank[line_sorted == j] for j in (lane, lane + 1, lane + 2)}
+        shared_rank = rank[lines[lane + 1]]
+        for src_line, dst_line in ((lane, lane + 2), (lane + 2, lane)):
+            src, dst = lines[src_line], lines[dst_line]
+            first = np.searchsorted(rank[dst], rank[src], side="right")
+            for offset in range(max_skip + 1):
+                pos = first + offset
+                keep = pos < dst.size
+                a, b = src[keep], dst[pos[keep]]
+                shared = np.searchsorted(shared_rank, rank[b]) - np.searchsorted(
+                    shared_rank, rank[a], side="right"
+                )
+                xa, xb = layout.x_m[a], layout.x_m[b]
+                outer = np.minimum(
+                    _count_strictly_between(layout.x_m[src], xa, xb),
+                    _count_strictly_between(layout.x_m[dst], xa, xb),
+                )
+                n = shared + outer
+                ok = n <= max_skip
+                parts.append((a[ok], b[ok], n[ok], EdgeKind.LANE_CHANGE))
+    if not parts:
+        return pd.DataFrame({"a": [], "b": [], "n_missed": [], "kind": []}, dtype=np.int64)
+    frame = pd.DataFrame(
+        {
+            "a": np.concatenate([p[0] for p in parts]).astype(np.int64),
+            "b": np.concatenate([p[1] for p in parts]).astype(np.int64),
+            "n_missed": np.concatenate([p[2] for p in parts]).astype(np.int64),
+            "kind": np.concatenate([np.full(p[0].size, int(p[3])) for p in parts]),
+        }
+    )
+    frame = frame.sort_values(["a", "b", "n_missed", "kind"], kind="stable")
+    return frame.drop_duplicates(["a", "b"]).reset_index(drop=True)
+
+
+def _count_strictly_between(sorted_x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """How many of ``sorted_x`` lie strictly between ``lo`` and ``hi``."""
+    xs = np.sort(sorted_x)
+    return np.maximum(
+        np.searchsorted(xs, hi, side="left") - np.searchsorted(xs, lo, side="right"), 0
+    )
+
+
+def _sensors_within(
+    layout: Layout,
+    sensor: np.ndarray,
+    x: np.ndarray,
+    reach_m: np.ndarray,
+    ahead: bool,
+) -> np.ndarray:
+    """Sensors of a detection's lane sequence passed within ``reach_m`` before (or after) it.
+
+    The fewest over the lanes the detection's line bounds; ``inf`` reach counts the whole
+    sequence to the road's start (end).
+    """
+    best = np.full(sensor.size, np.iinfo(np.int64).max, dtype=np.int64)
+    for lane in range(layout.n_lanes):
+        seq = layout.lane_sensors(lane)
+        pos_of = np.full(layout.n_sensors, -1, dtype=np.int64)
+        pos_of[seq] = np.arange(seq.size)
+        pos = pos_of[sensor]
+        member = pos >= 0
+        xs = layout.x_m[seq]
+        if ahead:
+            stop = np.searchsorted(xs, x + reach_m, side="left")
+            count = np.maximum(stop - pos - 1, 0)
+        else:
+            start = np.searchsorted(xs, x - reach_m, side="right")
+            count = np.maximum(pos - start, 0)
+        best = np.where(member, np.minimum(best, count), best)
+    return np.where(best == np.iinfo(np.int64).max, 0, best)
+
+
+def _entry_exit_loglik(
+    model: LinkModel,
+    layout: Layout,
+    features: pd.DataFrame,
+    speed_mps: np.ndarray,
+    window: tuple[float, float],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Best entry and exit score of each detection (nats) and their miss counts."""
+    sensor = features["sensor"].to_numpy()
+    x = features["x_m"].to_numpy()
+    t = features["t_on"].to_numpy()
+    v = np.maximum(speed_mps, model.v_min_mps)
+    before = _sensors_within(layout, sensor, x, v * np.maximum(t - window[0], 0.0), ahead=False)
+    after = _sensors_within(layout, sensor, x, v * np.maximum(window[1] - t, 0.0), ahead=True)
+    zero = np.zeros(t.size)
+    entry_edge = costs.entry_loglik(model, before, True)
+    entry_break = costs.entry_loglik(model, zero, False)
+    exit_edge = costs.exit_loglik(model, after, True)
+    exit_break = costs.exit_loglik(model, zero, False)
+    entry = np.maximum(entry_edge, entry_break)
+    exit_ = np.maximum(exit_edge, exit_break)
+    n_before = np.where(entry_edge >= entry_break, before, 0)
+    n_after = np.where(exit_edge >= exit_break, after, 0)
+    return entry, exit_, n_before, n_after
+
+
+def _ragged_arange(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """``concatenate([arange(s, s + c) for s, c in zip(starts, counts)])`` without the loop."""
+    total = int(counts.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    offsets = np.cumsum(counts) - counts
+    return np.arange(total, dtype=np.int64) - np.repeat(offsets - starts, counts)
+
+
+def _candidate_links(
+    model: LinkModel,
+    features: pd.DataFrame,
+    layout: Layout,
+    predictor: LinkPredictor,
+    pairs: pd.DataFrame,
+    exit_loglik: np.ndarray,
+    entry_floor: float,
+):
+    """Yield (source, target, n_missed, kind) chunks of detection pairs worth scoring.
+
+    Each source detection's targets at the pair's second sensor are those whose ``t_on`` lies
+    in the hard travel-time bounds and where the time term can still beat the exact pruning
+    bound; found by one :func:`numpy.searchsorted` on times keyed by sensor.
+    """
+    sensor = features["sensor"].to_numpy().astype(np.int64)
+    t_on = features["t_on"].to_numpy(dtype=float)
+    order = np.lexsort((np.arange(t_on.size), t_on, sensor))
+    t0 = float(t_on.min())
+    x_s = layout.x_m
+    dx_all = x_s[pairs["b"].to_numpy()] - x_s[pairs["a"].to_numpy()]
+    lo_hard, hi_hard = costs.travel_time_bounds(model, dx_all)
+    # A key that sorts by sensor then time and leaves room for every query window.
+    stride = float(t_on.max() - t0) + float(np.max(hi_hard, initial=0.0)) + 1.0
+    key = sensor[order] * stride + (t_on[order] - t0)
+    block_start = np.searchsorted(sensor[order], np.arange(layout.n_sensors), side="left")
+    block_end = np.searchsorted(sensor[order], np.arange(layout.n_sensors), side="right")
+    n_at = block_end - block_start
+    sig_bound = _max_signature_loglik(model) - model.log_false_density
+    log_2pi = np.log(2.0 * np.pi)
+
+    a, b = pairs["a"].to_numpy(), pairs["b"].to_numpy()
+    miss, kind = pairs["n_missed"].to_numpy(), pairs["kind"].to_numpy()
+    per_pair = n_at[a]
+    groups = np.cumsum(per_pair) // _CHUNK
+    for g in np.unique(groups):
+        sel = np.flatnonzero((groups == g) & (per_pair > 0))
+        if sel.size == 0:
+            continue
+        q_pair = np.repeat(sel, per_pair[sel])
+        q_src = order[_ragged_arange(block_start[a[sel]], per_pair[sel])]
+        dx = dx_all[q_pair]
+        mean, var = predictor.travel(q_src, dx)
+        total_var = var + 2.0 * model.sigma_time_s**2
+        need = (
+            exit_loglik[q_src] + entry_floor - sig_bound - costs.detect_loglik(model, miss[q_pair])
+        )
+        room = -2.0 * need - np.log(total_var) - log_2pi
+        half = np.sqrt(total_var * np.maximum(room, 0.0))
+        lo = np.maximum(mean - half, lo_hard[q_pair])
+        hi = np.minimum(mean + half, hi_hard[q_pair])
+        open_ = (room >= 0) & (lo <= hi)
+        base = b[q_pair] * stride + (t_on[q_src] - t0)
+        first = np.searchsorted(key, base + lo, side="left")
+        last = np.searchsorted(key, base + hi, side="right")
+        count = np.where(open_, last - first, 0)
+        src = np.repeat(q_src, count)
+        tgt = order[_ragged_arange(first, count)]
+        pair = np.repeat(q_pair, count)
+        yield src, tgt, miss[pair], kind[pair]
+
+
+def build_graph(
+    detections: pd.DataFrame,
+    layout: Layout,
+    model: LinkModel | None = None,
+    *,
+    max_skip: int = 2,
+    window: tuple[float, float] | None = None,
+    predictor: LinkPredictor | None = None,
+    features: pd.DataFrame | None = None,
+) -> FlowGraph:
+    """Build the time-space graph of a set of detections.
+
+    Parameters
+    ----------
+    detections : DataFrame
+        The contract's detections (:func:`flowtrack.io.read_detections`); detection ``i`` is
+        row ``i``.
+    layout : Layout
+        The sensor geometry; every ``sensor_id`` must be in it.
+    model : LinkModel, optional
+        The link likelihood's parameters (``LinkModel()`` if omitted).
+    max_skip : int
+        Most sensors of a lane's sequence a link may skip (missed detections), 0–8. Default 2.
+    window : (float, float), optional
+        Time window ``(start, end)``, s: tracks may start at ``start`` and end at ``end``
+        anywhere on the road at the cost of the sensors they would have passed inside it.
+        Default: the first and last ``t_on``.
+    predictor : LinkPredictor, optional
+        Source of the link predictions; :class:`DetectionPrior` if omitted.
+    features : DataFrame, optional
+        :func:`features.detection_features` of ``detections`` if already computed (with
+        ``model.effective_length_m``).
+
+    Returns
+    -------
+    FlowGraph
+    """
+    model = model or LinkModel()
+    if not 0 <= int(max_skip) <= MAX_SKIP_LIMIT:
+        raise ValueError(f"max_skip must be in 0..{MAX_SKIP_LIMIT}, got {max_skip}")
+    if features is None:
+        features = detection_features(detections, layout, model.effective_length_m)
+    features = features.reset_index(drop=True)
+    n = len(features)
+    t_on = features["t_on"].to_numpy(dtype=float)
+    if window is None:
+        window = (float(t_on.min()), float(t_on.max())) if n else (0.0, 0.0)
+    window = (float(window[0]), float(window[1]))
+    if n == 0:
+        empty = np.zeros(0)
+        return _assemble(n, (empty,) * 6, (empty,) * 4, window, max_skip)
+    predictor = predictor or DetectionPrior(features, layout, model)
+    ends = _entry_exit_loglik(model, layout, features, predictor.speed_mps, window)
+    entry, exit_ = ends[0], ends[1]
+    entry_floor = float(costs.entry_loglik(model, np.zeros(1), False)[0])
+    pairs = sensor_pairs(layout, int(max_skip))
+    kept = []
+    for src, tgt, miss, kind in _candidate_links(
+        model, features, layout, predictor, pairs, exit_, entry_floor
+    ):
+        scores = link_scores(model, features, predictor, src, tgt, miss)
+        total = scores["total"].to_numpy()
+        # Exact pruning: a link no better than an exit and an entry is never optimal.
+        good = np.isfinite(total) & (total > exit_[src] + entry[tgt])
+        lane = scores["target_lane"].to_numpy()
+        kept.append((src[good], tgt[good], miss[good], kind[good], -total[good], lane[good]))
+    links = tuple(np.concatenate([k[i] for k in kept]) if kept else np.zeros(0) for i in range(6))
+    return _assemble(n, links, ends, window, max_skip)
+
+
+def _assemble(n, links, ends, window, max_skip) -> FlowGraph:
+    """Lay the edges out in the documented order and compute integer costs.
+
+    ``links`` is (source, target, n_missed, kind, cost, target_lane) of the kept links,
+    ``ends`` (entry score, exit score, misses before, misses after) per detection.
+    """
+    det = np.arange(n, dtype=np.int64)
+    src, tgt, miss, kind, link_cost, lane = links
+    entry, exit_, n_before, n_after = ends
+    order = np.lexsort((tgt, src))
+    src, tgt = src[order].astype(np.int64), tgt[order].astype(np.int64)
+    tail = np.concatenate([2 + 2 * det, np.full(n, SOURCE), 3 + 2 * det, 3 + 2 * src, [SINK]])
+    head = np.concatenate([3 + 2 * det, 2 + 2 * det, np.full(n, SINK), 2 + 2 * tgt, [SOURCE]])
+    capacity = np.ones(tail.size, dtype=np.int32)
+    capacity[-1] = n
+    cost = np.concatenate([np.zeros(n), -entry, -exit_, link_cost[order], [0.0]])
+    kinds = np.concatenate(
+        [
+            np.full(n, EdgeKind.DETECTION),
+            np.full(n, EdgeKind.ENTRY),
+            np.full(n, EdgeKind.EXIT),
+            kind[order],
+            [EdgeKind.RETURN],
+        ]
+    ).astype(np.int8)
+    n_missed = np.concatenate([np.zeros(n), n_before, n_after, miss[order], [0]]).astype(np.int8)
+    target_lane = np.concatenate([np.full(3 * n, -1), lane[order], [-1]]).astype(np.int8)
+    tail, head = tail.astype(np.int32), head.astype(np.int32)
+    cost_int = integer_costs(cost, tail, head)
+    return FlowGraph(
+        n_detections=n,
+        tail=tail,
+        head=head,
+        capacity=capacity,
+        cost=cost,
+        cost_int=cost_int,
+        kind=kinds,
+        n_missed=n_missed,
+        target_lane=target_lane,
+        window=window,
+        max_skip=int(max_skip),
+    )
+
+
+def track_labels(graph: FlowGraph, flow: np.ndarray) -> np.ndarray:
+    """Track of each detection from an integral circulation, −1 where it is in no track.
+
+    Tracks are numbered 0, 1, … in the order of their first detection (edge order, i.e.
+    detection index, among the entry edges), so equal flows give equal labels.
+
+    Parameters
+    ----------
+    graph : FlowGraph
+    flow : int array (n_edges,)
+        A feasible integral circulation on ``graph``.
+
+    Returns
+    -------
+    int32 array (n_detections,)
+    """
+    n = graph.n_detections
+    flow = np.asarray(flow)
+    labels = np.full(n, -1, dtype=np.int32)
+    if n == 0:
+        return labels
+    starts = np.flatnonzero(flow[n : 2 * n] > 0)
+    used = graph.links()
+    used = used[flow[used] > 0]
+    prev = np.arange(n, dtype=np.int64)
+    prev[graph.node_detection(graph.head[used])] = graph.node_detection(graph.tail[used])
+    # Pointer doubling: every detection reaches its track's first detection in log steps.
+    root = prev.copy()
+    while True:
+        nxt = root[root]
+        if np.array_equal(nxt, root):
+            break
+        root = nxt
+    track_of_start = np.full(n, -1, dtype=np.int32)
+    track_of_start[starts] = np.arange(starts.size, dtype=np.int32)
+    in_track = flow[:n] > 0
+    labels[in_track] = track_of_start[root[in_track]]
+    return labels

@@ -1,0 +1,99 @@
+"""Small synthetic scenes for the tracker tests: constant-speed vehicles past lane-line sensors.
+
+Deliberately simple (the realistic simulator is ``flowtrack simulate``): enough to give the
+graph and the solvers real tracking structure — misses, false events, wrong side readings,
+lane changes — with a known truth, in milliseconds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from flowtrack.layout import Layout
+
+
+def make_scene(
+    seed: int = 0,
+    *,
+    n_vehicles: int = 20,
+    n_lanes: int = 2,
+    n_sections: int = 12,
+    spacing_m: float = 15.0,
+    stagger_m: float = 0.0,
+    headway_s: float = 2.0,
+    speed_mps: float = 25.0,
+    speed_spread: float = 0.1,
+    p_miss: float = 0.05,
+    n_false: int = 3,
+    p_side_error: float = 0.03,
+    lane_change_fraction: float = 0.2,
+    timing_sd_s: float = 0.01,
+) -> tuple[pd.DataFrame, pd.DataFrame, np.ndarray]:
+    """A scene: (sensors, detections, vehicle of each detection or −1 for a false one).
+
+    Sensors every ``spacing_m`` metres on ``n_lanes + 1`` lines (odd lines shifted by
+    ``stagger_m``); vehicles enter lanes in turn every ``headway_s`` seconds; a changing
+    vehicle moves one lane over at a random cross-section.
+    """
+    rng = np.random.default_rng(seed)
+    lines = np.arange(n_lanes + 1)
+    x = np.arange(n_sections) * spacing_m
+    sx = (x[None, :] + stagger_m * (lines[:, None] % 2)).ravel()
+    sline = np.repeat(lines, n_sections)
+    sensors = pd.DataFrame(
+        {
+            "sensor_id": [f"s{i:03d}" for i in range(sx.size)],
+            "x_m": sx,
+            "y_m": sline * 3.5,
+            "line": sline,
+        }
+    )
+    rows = []
+    for v in range(n_vehicles):
+        lane0 = v % n_lanes
+        t0 = v * headway_s / n_lanes + rng.uniform(0, 0.3)
+        speed = speed_mps * (1 + speed_spread * rng.standard_normal())
+        length = rng.choice([4.5, 4.5, 4.5, 12.0])
+        strength = np.exp(rng.normal(5.0, 0.7))
+        change_at = np.inf
+        lane1 = lane0
+        if n_lanes > 1 and rng.random() < lane_change_fraction:
+            change_at = rng.uniform(spacing_m, x[-1])
+            lane1 = lane0 + 1 if lane0 + 1 < n_lanes else lane0 - 1
+        for s in range(sx.size):
+            lane = lane0 if sx[s] < change_at else lane1
+            if sline[s] not in (lane, lane + 1) or rng.random() < p_miss:
+                continue
+            t_on = t0 + (sx[s] - 0.5) / speed + rng.normal(0, timing_sd_s)
+            occ = (length + 2.0) / speed
+            side = 1 if sline[s] == lane else -1
+            if rng.random() < p_side_error:
+                side = -side
+            rows.append((s, t_on, t_on + occ, strength * np.exp(rng.normal(0, 0.1)), side, v))
+    span = max(r[1] for r in rows) if rows else 1.0
+    for _ in range(n_false):
+        s = int(rng.integers(sx.size))
+        t_on = rng.uniform(0, span)
+        rows.append((s, t_on, t_on + rng.uniform(0.1, 0.5), np.exp(rng.normal(4, 1)), 1, -1))
+    frame = pd.DataFrame(rows, columns=["s", "t_on", "t_off", "strength_nT", "side", "vehicle"])
+    frame = frame.sort_values("t_on", kind="stable").reset_index(drop=True)
+    detections = pd.DataFrame(
+        {
+            "det_id": [f"d{i:05d}" for i in range(len(frame))],
+            "sensor_id": sensors["sensor_id"].to_numpy()[frame["s"].to_numpy()],
+            "t_on": frame["t_on"].to_numpy(),
+            "t_off": frame["t_off"].to_numpy(),
+            "strength_nT": frame["strength_nT"].to_numpy(),
+            "side": frame["side"].to_numpy().astype(np.int8),
+        }
+    )
+    return sensors, detections, frame["vehicle"].to_numpy()
+
+
+@pytest.fixture
+def scene():
+    """A two-lane scene with faults: (sensors, Layout, detections, truth vehicle)."""
+    sensors, detections, truth = make_scene(1)
+    return sensors, Layout.from_frame(sensors), detections, truth

@@ -1,0 +1,91 @@
+"""The global tracker end to end on small synthetic scenes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import make_scene
+
+from flowtrack.costs import LinkModel, travel_time_bounds
+from flowtrack.features import detection_features
+from flowtrack.flow import FlowTracker
+from flowtrack.layout import Layout
+
+
+def _purity(labels: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(share of tracked detections whose track's majority vehicle is theirs, vehicles split)."""
+    tracked = labels >= 0
+    agree, splits = 0, 0
+    for track in np.unique(labels[tracked]):
+        vehicles = truth[labels == track]
+        agree += np.max(np.bincount(vehicles[vehicles >= 0] + 1, minlength=1), initial=0)
+    for v in np.unique(truth[truth >= 0]):
+        splits += np.unique(labels[truth == v]).size - 1
+    return agree / max(tracked.sum(), 1), splits
+
+
+def test_fault_free_scene_is_tracked_perfectly():
+    sensors, detections, truth = make_scene(
+        5,
+        n_vehicles=30,
+        p_miss=0.0,
+        n_false=0,
+        p_side_error=0.0,
+        timing_sd_s=0.005,
+        lane_change_fraction=0.0,
+    )
+    labels = FlowTracker().fit(detections, sensors).labels_
+    assert (labels >= 0).all()
+    # One track per vehicle, one vehicle per track.
+    pairs = np.unique(np.stack([labels, truth]), axis=1)
+    assert pairs.shape[1] == np.unique(truth).size == np.unique(labels).size
+
+
+# The toy scene has no car-following: slow vehicles keep nearly equal speeds and lanes so
+# that none drives through another.
+SLOW = {"headway_s": 3.0, "speed_mps": 4.0, "speed_spread": 0.02, "lane_change_fraction": 0}
+
+
+@pytest.mark.parametrize("kw", [{}, {"stagger_m": 7.5}, SLOW])
+def test_scene_with_faults_is_tracked_well(kw):
+    sensors, detections, truth = make_scene(6, n_vehicles=40, n_false=12, **kw)
+    tracker = FlowTracker(max_skip=2).fit(detections, sensors)
+    purity, splits = _purity(tracker.labels_, truth)
+    assert purity > 0.98 and splits <= 2
+    # Most false events are left out.
+    assert (tracker.labels_[truth < 0] < 0).mean() >= 0.6
+    assert tracker.n_tracks_ == tracker.solution_.n_tracks
+    assert tracker.build_time_s_ > 0 and tracker.solve_time_s_ > 0
+
+
+def test_tracks_move_forward_in_space_and_time(scene):
+    sensors, layout, detections, _ = scene
+    tracker = FlowTracker().fit(detections, sensors)
+    f = detection_features(detections, layout)
+    rank = np.lexsort((layout.line, layout.x_m)).argsort()[f["sensor"].to_numpy()]
+    slack = -travel_time_bounds(LinkModel(), 0.0)[0]  # timing noise on a zero-length hop
+    for track in range(tracker.n_tracks_):
+        rows = np.flatnonzero(tracker.labels_ == track)
+        rows = rows[np.argsort(rank[rows], kind="stable")]
+        assert np.all(np.diff(rank[rows]) > 0)  # never the same sensor twice, never backwards
+        assert np.all(np.diff(f["t_on"].to_numpy()[rows]) >= -slack)
+
+
+def test_deterministic_across_runs_and_solvers(scene):
+    sensors, _, detections, _ = scene
+    runs = [FlowTracker(solver=s).fit(detections, sensors) for s in ("ortools", "ortools", "highs")]
+    assert all(np.array_equal(r.labels_, runs[0].labels_) for r in runs)
+    assert runs[0].objective_ == runs[2].objective_
+
+
+def test_empty_detections():
+    sensors, detections, _ = make_scene(0)
+    tracker = FlowTracker().fit(detections.iloc[:0], Layout.from_frame(sensors))
+    assert tracker.labels_.shape == (0,) and tracker.n_tracks_ == 0
+
+
+def test_unknown_sensor_is_an_error():
+    sensors, detections, _ = make_scene(0)
+    detections.loc[3, "sensor_id"] = "nowhere"
+    with pytest.raises(ValueError, match="nowhere"):
+        FlowTracker().fit(detections, sensors)

@@ -1,0 +1,194 @@
+"""The time-space graph: structure, feasibility of its links, exact pruning, determinism."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import make_scene
+
+from flowtrack import costs, graph
+from flowtrack.costs import LinkModel
+from flowtrack.features import detection_features
+from flowtrack.graph import EdgeKind, build_graph, sensor_pairs, track_labels
+from flowtrack.layout import Layout
+from flowtrack.solvers import solve_flow
+
+
+def _rank(layout: Layout) -> np.ndarray:
+    order = np.lexsort((layout.line, layout.x_m))
+    rank = np.empty(layout.n_sensors, dtype=int)
+    rank[order] = np.arange(layout.n_sensors)
+    return rank
+
+
+def _link_ends(g):
+    links = g.links()
+    return links, g.node_detection(g.tail[links]), g.node_detection(g.head[links])
+
+
+def test_sensor_pairs_follow_lane_sequences():
+    sensors, _, _ = make_scene(0, n_sections=5)
+    layout = Layout.from_frame(sensors)
+    pairs = sensor_pairs(layout, max_skip=2)
+    rank = _rank(layout)
+    assert (rank[pairs["a"]] < rank[pairs["b"]]).all()
+    assert not pairs.duplicated(["a", "b"]).any()
+    links = pairs[pairs["kind"] == EdgeKind.LINK]
+    # Every consecutive pair of each lane's sequence is a zero-miss link.
+    for lane in range(layout.n_lanes):
+        seq = layout.lane_sensors(lane)
+        got = set(zip(links["a"], links["b"], links["n_missed"], strict=True))
+        assert all((a, b, 0) in got for a, b in itertools.pairwise(seq))
+    # Outer line of lane 0 to the next cross-section's outer line of lane 1: the shared line
+    # is missed twice; the other way round its misses belong to the neighbouring links.
+    at = {(layout.x_m[s], layout.line[s]): s for s in range(layout.n_sensors)}
+    change = pairs[pairs["kind"] == EdgeKind.LANE_CHANGE].set_index(["a", "b"])["n_missed"]
+    assert change[(at[(0.0, 0)], at[(15.0, 2)])] == 2
+    assert change[(at[(0.0, 2)], at[(15.0, 0)])] == 0
+    assert (pairs["n_missed"] <= 2).all()
+
+
+def test_edge_layout_and_bookkeeping(scene):
+    _, layout, detections, _ = scene
+    g = build_graph(detections, layout, max_skip=2)
+    n = len(detections)
+    det = np.arange(n)
+    assert g.n_nodes == 2 + 2 * n
+    assert (g.kind[:n] == EdgeKind.DETECTION).all()
+    assert (g.tail[:n] == 2 + 2 * det).all() and (g.head[:n] == 3 + 2 * det).all()
+    assert (g.kind[n : 2 * n] == EdgeKind.ENTRY).all() and (g.tail[n : 2 * n] == 0).all()
+    assert (g.kind[2 * n : 3 * n] == EdgeKind.EXIT).all() and (g.head[2 * n : 3 * n] == 1).all()
+    assert g.kind[-1] == EdgeKind.RETURN and g.capacity[-1] == n
+    assert (g.capacity[:-1] == 1).all()
+    assert g.tail.dtype == np.int32 and g.kind.dtype == np.int8
+    assert np.isfinite(g.cost).all()
+    assert not pd.DataFrame({"t": g.tail, "h": g.head}).duplicated().any()
+    assert g.summary()["edges"] == g.n_edges
+
+
+def test_links_go_forward_and_are_feasible(scene):
+    _, layout, detections, _ = scene
+    model = LinkModel()
+    g = build_graph(detections, layout, model, max_skip=2)
+    _, src, tgt = _link_ends(g)
+    f = detection_features(detections, layout)
+    rank = _rank(layout)[f["sensor"].to_numpy()]
+    assert (rank[src] < rank[tgt]).all()  # acyclic apart from the return arc
+    dx = f["x_m"].to_numpy()[tgt] - f["x_m"].to_numpy()[src]
+    dt = f["t_on"].to_numpy()[tgt] - f["t_on"].to_numpy()[src]
+    lo, hi = costs.travel_time_bounds(model, dx)
+    assert (dx >= 0).all() and (dt >= lo).all() and (dt <= hi).all()
+    assert (g.n_missed[g.links()] <= 2).all()
+
+
+def _unpruned_graph(detections, layout, model, max_skip):
+    """Every link inside the hard travel-time bounds, found by a loop over sensor pairs."""
+    f = detection_features(detections, layout)
+    prior = graph.DetectionPrior(f, layout, model)
+    window = (f["t_on"].min(), f["t_on"].max())
+    ends = graph._entry_exit_loglik(model, layout, f, prior.speed_mps, window)
+    sensor, t = f["sensor"].to_numpy(), f["t_on"].to_numpy()
+    src, tgt, miss, kind = [], [], [], []
+    for a, b, m, k in sensor_pairs(layout, max_skip).itertuples(index=False):
+        lo, hi = costs.travel_time_bounds(model, layout.x_m[b] - layout.x_m[a])
+        i, j = np.flatnonzero(sensor == a), np.flatnonzero(sensor == b)
+        dt = t[j][None, :] - t[i][:, None]
+        ii, jj = np.nonzero((dt >= lo) & (dt <= hi))
+        src.append(i[ii]), tgt.append(j[jj]), miss.append(np.full(ii.size, m))
+        kind.append(np.full(ii.size, k))
+    src, tgt, miss, kind = (np.concatenate(v) for v in (src, tgt, miss, kind))
+    scores = graph.link_scores(model, f, prior, src, tgt, miss)
+    links = (src, tgt, miss, kind, -scores["total"].to_numpy(), scores["target_lane"].to_numpy())
+    return graph._assemble(len(f), links, ends, window, max_skip)
+
+
+@pytest.mark.parametrize(
+    "kw", [{}, {"stagger_m": 6.0}, {"headway_s": 3.0, "speed_mps": 4.0, "speed_spread": 0.02}]
+)
+def test_pruning_is_exact(kw):
+    sensors, detections, _ = make_scene(3, n_vehicles=24, **kw)
+    layout = Layout.from_frame(sensors)
+    model = LinkModel()
+    pruned = build_graph(detections, layout, model, max_skip=2)
+    full = _unpruned_graph(detections, layout, model, 2)
+    assert full.n_edges > pruned.n_edges
+    a, b = solve_flow(pruned, "ortools"), solve_flow(full, "ortools")
+    assert a.objective == pytest.approx(b.objective, rel=1e-9)
+    assert (track_labels(pruned, a.flow) == track_labels(full, b.flow)).all()
+
+
+def test_build_is_deterministic(scene):
+    _, layout, detections, _ = scene
+    g1 = build_graph(detections, layout)
+    g2 = build_graph(detections, layout)
+    for name in ("tail", "head", "capacity", "cost", "cost_int", "kind", "n_missed"):
+        assert np.array_equal(getattr(g1, name), getattr(g2, name)), name
+
+
+def test_empty_input_and_silent_sensors():
+    sensors, detections, truth = make_scene(2, n_vehicles=10)
+    layout = Layout.from_frame(sensors)
+    empty = build_graph(detections.iloc[:0], layout)
+    assert empty.n_detections == 0 and empty.n_edges == 1 and empty.kind[0] == EdgeKind.RETURN
+    # Silence one whole cross-section: tracks must bridge it with skip links.
+    silent = sensors["sensor_id"][sensors["x_m"] == 60.0].to_numpy()
+    keep = ~detections["sensor_id"].isin(silent).to_numpy()
+    g = build_graph(detections[keep].reset_index(drop=True), layout, max_skip=2)
+    labels = track_labels(g, solve_flow(g).flow)
+    vehicles = truth[keep]
+    for v in np.unique(vehicles[vehicles >= 0]):
+        assert np.unique(labels[vehicles == v]).size == 1
+
+
+def test_entry_is_cheap_only_at_the_edges(scene):
+    _, layout, detections, _ = scene
+    g = build_graph(detections, layout)
+    n = len(detections)
+    f = detection_features(detections, layout)
+    entry = g.cost[n : 2 * n]
+    first_section = f["x_m"].to_numpy() == 0.0
+    late = f["t_on"].to_numpy() > f["t_on"].min() + 5.0
+    # Deep inside the road and late in the window a start is a break.
+    mid = (f["x_m"].to_numpy() > 100.0) & late
+    assert entry[first_section & late].max() < entry[mid].min()
+    model = LinkModel()
+    expected = -costs.entry_loglik(model, np.zeros(1), False)[0]
+    assert entry[mid] == pytest.approx(np.full(mid.sum(), expected))
+
+
+def test_predictor_is_pluggable(scene):
+    _, layout, detections, _ = scene
+    model = LinkModel()
+    f = detection_features(detections, layout)
+    slow = graph.DetectionPrior(f, layout, model, speed_mps=np.full(len(f), 5.0))
+    g_default = build_graph(detections, layout, model)
+    g_slow = build_graph(detections, layout, model, predictor=slow)
+    # At 5 m/s instead of ~25 m/s the true 0.6 s hops are implausible: the optimum is worse.
+    assert solve_flow(g_slow).objective > solve_flow(g_default).objective + 100.0
+    links, src, tgt = _link_ends(g_default)
+    rescored = graph.link_scores(model, f, slow, src, tgt, g_default.n_missed[links])
+    cost = g_default.cost.copy()
+    cost[links] = -rescored["total"].to_numpy()
+    g_new = g_default.with_costs(cost)
+    assert np.array_equal(g_new.cost_int, graph.integer_costs(cost, g_new.tail, g_new.head))
+    with pytest.raises(ValueError, match="costs"):
+        g_default.with_costs(cost[:-1])
+
+
+def test_integer_costs_break_ties_below_resolution():
+    tail = np.arange(1000, dtype=np.int32)
+    head = tail + 1
+    c = graph.integer_costs(np.full(1000, 1.2346), tail, head)
+    steps = c // graph.TIE_BREAK_LEVELS
+    assert (steps == 1235).all()
+    assert np.unique(c).size > 990  # equal costs, distinct integers
+    assert (graph.integer_costs(np.array([1.0]), tail[:1], head[:1]) == c[:1] - 235 * 65536).all()
+
+
+def test_bad_max_skip(scene):
+    _, layout, detections, _ = scene
+    with pytest.raises(ValueError, match="max_skip"):
+        build_graph(detections, layout, max_skip=9)
