@@ -93,7 +93,11 @@ TIE_BREAK_LEVELS = 1 << 16
 MAX_SKIP_LIMIT = 8
 """Largest ``max_skip`` accepted (``n_missed`` is stored as int8)."""
 
-_CHUNK = 1 << 20
+_CHUNK = 1 << 18
+"""Links scored at once (bounds the build's working memory)."""
+
+_QUERY_CHUNK = 1 << 16
+"""Source detections searched at once."""
 
 
 class EdgeKind(IntEnum):
@@ -240,12 +244,15 @@ def _max_signature_loglik(model: LinkModel) -> float:
 
 def _edge_hash(tail: np.ndarray, head: np.ndarray) -> np.ndarray:
     """splitmix64 of the edge's end nodes, in ``[0, TIE_BREAK_LEVELS)``."""
-    z = (tail.astype(np.uint64) << np.uint64(32)) | head.astype(np.uint64)
-    z = z + np.uint64(0x9E3779B97F4A7C15)
-    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    z = z ^ (z >> np.uint64(31))
-    return (z >> np.uint64(48)).astype(np.int64)
+    z = tail.astype(np.uint64) << np.uint64(32)
+    z |= head.astype(np.uint64)
+    z += np.uint64(0x9E3779B97F4A7C15)
+    for shift, factor in ((30, 0xBF58476D1CE4E5B9), (27, 0x94D049BB133111EB)):
+        z ^= z >> np.uint64(shift)
+        z *= np.uint64(factor)
+    z ^= z >> np.uint64(31)
+    z >>= np.uint64(48)
+    return z.view(np.int64)
 
 
 def integer_costs(cost: np.ndarray, tail: np.ndarray, head: np.ndarray) -> np.ndarray:
@@ -255,8 +262,10 @@ def integer_costs(cost: np.ndarray, tail: np.ndarray, head: np.ndarray) -> np.nd
     below one resolution step, so it only orders solutions whose costs tie at 1e-3 nats, and it
     orders them the same way in every solver and every run.
     """
-    steps = np.rint(np.asarray(cost, dtype=float) / COST_RESOLUTION_NATS).astype(np.int64)
-    return steps * TIE_BREAK_LEVELS + _edge_hash(np.asarray(tail), np.asarray(head))
+    out = np.rint(np.asarray(cost, dtype=float) / COST_RESOLUTION_NATS).astype(np.int64)
+    out *= TIE_BREAK_LEVELS
+    out += _edge_hash(np.asarray(tail), np.asarray(head))
+    return out
 
 
 # --------------------------------------------------------------------------- the graph
@@ -515,7 +524,7 @@ def _candidate_links(
     a, b = pairs["a"].to_numpy(), pairs["b"].to_numpy()
     miss, kind = pairs["n_missed"].to_numpy(), pairs["kind"].to_numpy()
     per_pair = n_at[a]
-    groups = np.cumsum(per_pair) // _CHUNK
+    groups = np.cumsum(per_pair) // _QUERY_CHUNK
     for g in np.unique(groups):
         sel = np.flatnonzero((groups == g) & (per_pair > 0))
         if sel.size == 0:
@@ -600,15 +609,24 @@ def build_graph(
     entry_floor = float(costs.entry_loglik(model, np.zeros(1), False)[0])
     pairs = sensor_pairs(layout, int(max_skip))
     kept = []
-    for src, tgt, miss, kind in _candidate_links(
-        model, features, layout, predictor, pairs, exit_, entry_floor
-    ):
-        scores = link_scores(model, features, predictor, src, tgt, miss)
-        total = scores["total"].to_numpy()
-        # Exact pruning: a link no better than an exit and an entry is never optimal.
-        good = np.isfinite(total) & (total > exit_[src] + entry[tgt])
-        lane = scores["target_lane"].to_numpy()
-        kept.append((src[good], tgt[good], miss[good], kind[good], -total[good], lane[good]))
+    for chunk in _candidate_links(model, features, layout, predictor, pairs, exit_, entry_floor):
+        for part in range(0, chunk[0].size, _CHUNK):
+            src, tgt, miss, kind = (c[part : part + _CHUNK] for c in chunk)
+            scores = link_scores(model, features, predictor, src, tgt, miss)
+            total = scores["total"].to_numpy()
+            # Exact pruning: a link no better than an exit and an entry is never optimal.
+            good = np.isfinite(total) & (total > exit_[src] + entry[tgt])
+            lane = scores["target_lane"].to_numpy()
+            kept.append(
+                (
+                    src[good].astype(np.int32),
+                    tgt[good].astype(np.int32),
+                    miss[good].astype(np.int8),
+                    kind[good].astype(np.int8),
+                    -total[good],
+                    lane[good].astype(np.int8),
+                )
+            )
     links = tuple(np.concatenate([k[i] for k in kept]) if kept else np.zeros(0) for i in range(6))
     return _assemble(n, links, ends, window, max_skip)
 
@@ -619,28 +637,29 @@ def _assemble(n, links, ends, window, max_skip) -> FlowGraph:
     ``links`` is (source, target, n_missed, kind, cost, target_lane) of the kept links,
     ``ends`` (entry score, exit score, misses before, misses after) per detection.
     """
-    det = np.arange(n, dtype=np.int64)
+    det = np.arange(n, dtype=np.int32)
     src, tgt, miss, kind, link_cost, lane = links
     entry, exit_, n_before, n_after = ends
     order = np.lexsort((tgt, src))
-    src, tgt = src[order].astype(np.int64), tgt[order].astype(np.int64)
-    tail = np.concatenate([2 + 2 * det, np.full(n, SOURCE), 3 + 2 * det, 3 + 2 * src, [SINK]])
-    head = np.concatenate([3 + 2 * det, 2 + 2 * det, np.full(n, SINK), 2 + 2 * tgt, [SOURCE]])
-    capacity = np.ones(tail.size, dtype=np.int32)
+    src, tgt = src[order].astype(np.int32), tgt[order].astype(np.int32)
+    i32 = np.int32
+    tail = np.concatenate([2 + 2 * det, np.full(n, SOURCE, i32), 3 + 2 * det, 3 + 2 * src, [SINK]])
+    head = np.concatenate([3 + 2 * det, 2 + 2 * det, np.full(n, SINK, i32), 2 + 2 * tgt, [SOURCE]])
+    tail, head = tail.astype(i32, copy=False), head.astype(i32, copy=False)
+    capacity = np.ones(tail.size, dtype=i32)
     capacity[-1] = n
     cost = np.concatenate([np.zeros(n), -entry, -exit_, link_cost[order], [0.0]])
     kinds = np.concatenate(
         [
-            np.full(n, EdgeKind.DETECTION),
-            np.full(n, EdgeKind.ENTRY),
-            np.full(n, EdgeKind.EXIT),
-            kind[order],
+            np.full(n, EdgeKind.DETECTION, np.int8),
+            np.full(n, EdgeKind.ENTRY, np.int8),
+            np.full(n, EdgeKind.EXIT, np.int8),
+            kind[order].astype(np.int8),
             [EdgeKind.RETURN],
         ]
-    ).astype(np.int8)
+    ).astype(np.int8, copy=False)
     n_missed = np.concatenate([np.zeros(n), n_before, n_after, miss[order], [0]]).astype(np.int8)
     target_lane = np.concatenate([np.full(3 * n, -1), lane[order], [-1]]).astype(np.int8)
-    tail, head = tail.astype(np.int32), head.astype(np.int32)
     cost_int = integer_costs(cost, tail, head)
     return FlowGraph(
         n_detections=n,
