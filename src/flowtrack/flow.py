@@ -31,7 +31,7 @@ class FlowTracker:
         A :data:`flowtrack.solvers.SOLVERS` name (``ortools``, ``networkx``, ``highs``,
         ``clarabel``); the first installed one if omitted.
     max_skip : int
-        Most sensors of a lane's sequence a link may skip (missed detections). Default 2.
+        Most sensors of a lane's sequence a link may skip (missed detections). Default 3.
     window : (float, float), optional
         Time window ``(start, end)``, s; default the data's first and last ``t_on``.
 
@@ -56,7 +56,7 @@ class FlowTracker:
         self,
         model: LinkModel | None = None,
         solver: str | None = None,
-        max_skip: int = 2,
+        max_skip: int = 3,
         window: tuple[float, float] | None = None,
     ):
         self.model = model

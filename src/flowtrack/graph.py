@@ -130,9 +130,13 @@ class LinkPredictor(Protocol):
         """Lane distribution at ``source``, shape (n, n_lanes)."""
 
     def signature(
-        self, source: np.ndarray, same_line: np.ndarray
+        self, source: np.ndarray, target: np.ndarray, same_line: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Predicted log occupancy, its variance, log strength and its variance at the target."""
+        """Predicted log occupancy, its variance, log strength and its variance at the target.
+
+        May use the target's detection (not its signature) but not its time: the candidate
+        search has already used the travel prediction.
+        """
 
 
 class DetectionPrior:
@@ -158,8 +162,9 @@ class DetectionPrior:
         if speed_mps is None:
             speed_mps = local_speed(features, v_min_mps=model.v_min_mps, v_max_mps=model.v_max_mps)
         self.speed_mps = np.asarray(speed_mps, dtype=float)
-        self._log_occ = np.log(features["occupancy_s"].to_numpy(dtype=float))
-        self._occ_var = 2.0 * model.sigma_time_s**2 / features["occupancy_s"].to_numpy(float) ** 2
+        occupancy = features["occupancy_s"].to_numpy(dtype=float)
+        self._log_occ = np.log(occupancy)
+        self._occ_var = 2.0 * model.sigma_time_s**2 / occupancy**2
         self._log_strength = features["log_strength"].to_numpy(dtype=float)
         self._lane_prob = costs.detection_lane_prob(
             model, layout, features["line"].to_numpy(), features["side"].to_numpy()
@@ -173,7 +178,7 @@ class DetectionPrior:
         """The source's side-reading lane distribution, (n, n_lanes)."""
         return self._lane_prob[source]
 
-    def signature(self, source, same_line):
+    def signature(self, source, target, same_line):
         """The source's log occupancy and log strength (the same at the target), variances."""
         zero = np.zeros(np.shape(source))
         return self._log_occ[source], self._occ_var[source], self._log_strength[source], zero
@@ -208,7 +213,7 @@ def link_scores(
     dx = x[target] - x[source]
     same_line = line[source] == line[target]
     mean, var = predictor.travel(source, dx)
-    log_occ, occ_var, log_strength, strength_var = predictor.signature(source, same_line)
+    log_occ, occ_var, log_strength, strength_var = predictor.signature(source, target, same_line)
     return costs.link_loglik(
         model,
         dt_s=t_on[target] - t_on[source],
@@ -557,7 +562,7 @@ def build_graph(
     layout: Layout,
     model: LinkModel | None = None,
     *,
-    max_skip: int = 2,
+    max_skip: int = 3,
     window: tuple[float, float] | None = None,
     predictor: LinkPredictor | None = None,
     features: pd.DataFrame | None = None,
@@ -574,7 +579,8 @@ def build_graph(
     model : LinkModel, optional
         The link likelihood's parameters (``LinkModel()`` if omitted).
     max_skip : int
-        Most sensors of a lane's sequence a link may skip (missed detections), 0–8. Default 2.
+        Most sensors of a lane's sequence a link may skip (missed detections), 0–8. Default 3
+        (with co-located lines one missed cross-section is two sensors).
     window : (float, float), optional
         Time window ``(start, end)``, s: tracks may start at ``start`` and end at ``end``
         anywhere on the road at the cost of the sensors they would have passed inside it.
