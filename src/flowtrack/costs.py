@@ -15,7 +15,9 @@ detection, in natural-log units:
 
 - :math:`\ell_\text{time}`: the target's entry time against the predicted arrival,
   :math:`\log \mathcal N(\Delta t;\ \mu,\ \sigma^2_\text{motion} + 2\sigma_t^2)`, the
-  :math:`2\sigma_t^2` being the clock offset and sampling quantisation of both detections.
+  :math:`2\sigma_t^2` being the clock offset and sampling quantisation of both detections,
+  mixed with a small share ``p_time_outlier`` of a wider Gaussian for a sensor whose clock
+  is off by an NTP outlier (50–200 ms, held until the next sync).
 - :math:`\ell_\text{lane}`: the source's lane distribution moved over the hop by the
   lane-change rate, times the probability of the target's ``side`` reading given the lane
   it puts the vehicle in, over the chance of that reading from a false event. The best lane
@@ -73,6 +75,11 @@ class LinkModel:
     sigma_time_s : float
         Timing noise of one detection, seconds: its sensor's clock offset and the sampling
         quantisation together. Default 0.025 (offsets 1–20 ms ⊕ a 66 ms period / √12).
+    p_time_outlier : float
+        Share of links whose time difference carries a clock outlier. Default 0.01 (1 % of
+        NTP polls leave an outlier offset).
+    sigma_time_outlier_s : float
+        Spread of such an outlier, seconds. Default 0.15 (outliers of 50–200 ms).
     speed_cv : float
         Relative spread of a vehicle's speed around the prior it is predicted from when no
         track state is known (a local traffic speed). Default 0.15.
@@ -109,6 +116,8 @@ class LinkModel:
     p_far_line: float = 0.02
     lane_changes_per_km: float = 0.4
     sigma_time_s: float = 0.025
+    p_time_outlier: float = 0.01
+    sigma_time_outlier_s: float = 0.15
     speed_cv: float = 0.15
     sigma_log_occupancy: float = 0.08
     sigma_log_occupancy_any: float = 0.45
@@ -163,16 +172,43 @@ def travel_time_bounds(model: LinkModel, dx_m: np.ndarray) -> tuple[np.ndarray, 
 # --------------------------------------------------------------------------- score terms
 
 
+def _time_components(model: LinkModel, var_s2) -> tuple[tuple[float, np.ndarray], ...]:
+    """(log weight, variance) of the timing mixture's two Gaussians."""
+    var = np.asarray(var_s2, dtype=float) + 2.0 * model.sigma_time_s**2
+    eps = model.p_time_outlier
+    if eps <= 0.0:
+        return ((0.0, var),)
+    return (np.log1p(-eps), var), (np.log(eps), var + model.sigma_time_outlier_s**2)
+
+
 def time_loglik(
     model: LinkModel, dt_s: np.ndarray, mean_s: np.ndarray, var_s2: np.ndarray
 ) -> np.ndarray:
     """log density (1/s) of an observed time difference given a predicted mean and variance.
 
-    ``var_s2`` is the motion part; both detections' timing noise is added here.
+    ``var_s2`` is the motion part; both detections' timing noise is added here, and a share
+    ``p_time_outlier`` of the density has the clock-outlier spread added as well.
     """
-    var = np.asarray(var_s2, dtype=float) + 2.0 * model.sigma_time_s**2
-    z2 = (np.asarray(dt_s, dtype=float) - mean_s) ** 2 / var
-    return -0.5 * (z2 + np.log(var) + _LOG_2PI)
+    z2 = (np.asarray(dt_s, dtype=float) - mean_s) ** 2
+    parts = [w - 0.5 * (z2 / v + np.log(v) + _LOG_2PI) for w, v in _time_components(model, var_s2)]
+    return parts[0] if len(parts) == 1 else np.logaddexp(*parts)
+
+
+def time_window(model: LinkModel, var_s2: np.ndarray, min_loglik: np.ndarray) -> np.ndarray:
+    """Half-width (s) around the predicted time outside which :func:`time_loglik` is below
+    ``min_loglik``; NaN where it is below it everywhere.
+
+    Each mixture component is bounded by its own Gaussian at ``min_loglik − log 2``, so the
+    window may be a little wider than needed but never narrower: a search within it misses
+    nothing that scores ``min_loglik`` or more.
+    """
+    floor = np.asarray(min_loglik, dtype=float) - np.log(2.0)
+    half = np.full(np.broadcast(floor, var_s2).shape, np.nan)
+    for w, v in _time_components(model, var_s2):
+        room = 2.0 * (w - 0.5 * (np.log(v) + _LOG_2PI) - floor)
+        with np.errstate(invalid="ignore"):
+            half = np.fmax(half, np.where(room >= 0, np.sqrt(v * np.maximum(room, 0.0)), np.nan))
+    return half
 
 
 def _gaussian_ratio(x, mean, var_near, var_any) -> np.ndarray:

@@ -524,7 +524,6 @@ def _candidate_links(
     block_end = np.searchsorted(sensor[order], np.arange(layout.n_sensors), side="right")
     n_at = block_end - block_start
     sig_bound = _max_signature_loglik(model) - model.log_false_density
-    log_2pi = np.log(2.0 * np.pi)
 
     a, b = pairs["a"].to_numpy(), pairs["b"].to_numpy()
     miss, kind = pairs["n_missed"].to_numpy(), pairs["kind"].to_numpy()
@@ -538,15 +537,13 @@ def _candidate_links(
         q_src = order[_ragged_arange(block_start[a[sel]], per_pair[sel])]
         dx = dx_all[q_pair]
         mean, var = predictor.travel(q_src, dx)
-        total_var = var + 2.0 * model.sigma_time_s**2
         need = (
             exit_loglik[q_src] + entry_floor - sig_bound - costs.detect_loglik(model, miss[q_pair])
         )
-        room = -2.0 * need - np.log(total_var) - log_2pi
-        half = np.sqrt(total_var * np.maximum(room, 0.0))
+        half = costs.time_window(model, var, need)
         lo = np.maximum(mean - half, lo_hard[q_pair])
         hi = np.minimum(mean + half, hi_hard[q_pair])
-        open_ = (room >= 0) & (lo <= hi)
+        open_ = np.isfinite(half) & (lo <= hi)
         base = b[q_pair] * stride + (t_on[q_src] - t0)
         first = np.searchsorted(key, base + lo, side="left")
         last = np.searchsorted(key, base + hi, side="right")
