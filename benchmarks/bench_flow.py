@@ -147,7 +147,7 @@ def run_one(scene: str, size: int, solver: str, case: str | None) -> dict:
     model = LinkModel()
     start = time.perf_counter()
     features = detection_features(detections, layout, model.effective_length_m)
-    graph = build_graph(detections, layout, model, max_skip=2, features=features)
+    graph = build_graph(detections, layout, model, features=features)
     build = time.perf_counter() - start
     solution = solve_flow(graph, solver)
     rss_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
