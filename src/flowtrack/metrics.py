@@ -344,40 +344,50 @@ class _DetectionFrame:
     @classmethod
     def build(cls, result: Result, truth: Truth, detections) -> _DetectionFrame:
         td = truth.detections
-        det_ids = pd.Index(td["det_id"].to_numpy(dtype=object))
-        vid = td["vehicle_id"].fillna("").to_numpy(dtype=object)
-        known_vehicles = truth.vehicles["vehicle_id"].to_numpy(dtype=object)
-        vehicle_ids = pd.unique(np.concatenate([known_vehicles, vid[vid != ""]]))
-        vehicle = pd.Index(vehicle_ids).get_indexer(vid)  # "" → −1
+        n = len(td)
+        vehicle, vehicle_ids = _codes(truth.vehicles["vehicle_id"], td["vehicle_id"])
 
         a = result.assignments
-        a_det = a["det_id"].to_numpy(dtype=object)
-        where = det_ids.get_indexer(a_det)
+        where = _positions(a["det_id"], td["det_id"])
         if (where < 0).any():
-            raise ValueError(f"assigned detection {a_det[where < 0][0]!r} is not in the truth")
-        tid = np.full(len(td), "", dtype=object)
-        tid[where] = a["track_id"].fillna("").to_numpy(dtype=object)
-        track_ids = pd.unique(
-            np.concatenate([result.tracks["track_id"].to_numpy(dtype=object), tid[tid != ""]])
-        )
-        track = pd.Index(track_ids).get_indexer(tid)
+            bad = a["det_id"].to_numpy(dtype=object)[where < 0][0]
+            raise ValueError(f"assigned detection {bad!r} is not in the truth")
+        k, track_ids = _codes(result.tracks["track_id"], a["track_id"])
+        track = np.full(n, -1, dtype=np.int64)
+        track[where] = k
 
         if detections is None:
-            rank = np.arange(len(td), dtype=float)
+            rank = np.arange(n, dtype=float)
         else:
-            at = pd.Index(detections["det_id"].to_numpy(dtype=object)).get_indexer(det_ids)
+            at = _positions(td["det_id"], detections["det_id"])
             if (at < 0).any():
-                raise ValueError(f"truth detection {det_ids[at < 0][0]!r} is not in detections")
+                bad = td["det_id"].to_numpy(dtype=object)[at < 0][0]
+                raise ValueError(f"truth detection {bad!r} is not in detections")
             rank = detections["t_on"].to_numpy(dtype=float)[at]
         return cls(
             vehicle=vehicle,
             track=track,
             rank=rank,
-            vehicle_ids=np.asarray(vehicle_ids, dtype=object),
-            track_ids=np.asarray(track_ids, dtype=object),
-            n_vehicle_det=np.bincount(vehicle[vehicle >= 0], minlength=len(vehicle_ids)),
-            n_track_det=np.bincount(track[track >= 0], minlength=len(track_ids)),
+            vehicle_ids=vehicle_ids,
+            track_ids=track_ids,
+            n_vehicle_det=np.bincount(vehicle[vehicle >= 0], minlength=vehicle_ids.size),
+            n_track_det=np.bincount(track[track >= 0], minlength=track_ids.size),
         )
+
+
+def _codes(known: pd.Series, values: pd.Series) -> tuple[np.ndarray, np.ndarray]:
+    """Integer code of each of ``values`` (−1 where empty) over the ids ``known`` ∪ ``values``."""
+    values = values.astype("string")
+    both = pd.concat([known.astype("string"), values.mask(values.fillna("") == "")])
+    codes, uniques = pd.factorize(both.to_numpy(dtype=object, na_value=None), use_na_sentinel=True)
+    return codes[len(known) :].astype(np.int64), np.asarray(uniques, dtype=object)
+
+
+def _positions(keys: pd.Series, table: pd.Series) -> np.ndarray:
+    """Row of ``table`` holding each of ``keys`` (−1 where absent)."""
+    if len(keys) == len(table) and pd.Index(keys).equals(pd.Index(table)):
+        return np.arange(len(keys))  # the common case: both tables list detections alike
+    return pd.Index(table.astype("string")).get_indexer(keys.astype("string"))
 
 
 @dataclass(frozen=True)
