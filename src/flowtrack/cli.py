@@ -39,9 +39,17 @@ def _cmd_validate(args) -> int:
 def _cmd_evaluate(args) -> int:
     from flowtrack import io, metrics
 
-    truth = io.read_truth(args.truth)
+    if not args.gate > 0:
+        raise BadInput(f"--gate must be a positive distance in metres, got {args.gate}")
+    layout = args.layout or io.find_table(args.truth, "sensors", required=False)
+    sensors = io.read_sensors(layout) if layout else None
+    found = io.find_table(args.truth, "detections", required=False)
+    detections = io.read_detections(found, sensors) if found else None
+    truth = io.read_truth(args.truth, None if found is None else detections["det_id"].to_numpy())
     result = io.read_result(args.result_dir, truth.detections["det_id"].to_numpy())
-    scores = metrics.evaluate(result, truth, gate_m=args.gate)
+    scores = metrics.evaluate(
+        result, truth, gate_m=args.gate, sensors=sensors, detections=detections
+    )
     print(json.dumps(scores.to_dict(), indent=2) if args.json else scores.to_text())
     return EXIT_OK
 
@@ -76,14 +84,29 @@ def build_parser() -> argparse.ArgumentParser:
         description="Score a result folder (assignments, tracks, trajectories) against the "
         "truth tables of a case: detection-level IDF1/IDP/IDR, track accuracy, identity "
         "switches, fragmentations, false tracks, count error, speed error (m/s), and "
-        "position-level MOTA/IDF1/HOTA at 1 Hz.",
+        "position-level MOTA/IDF1/HOTA at 1 Hz. When TRUTH_DIR also holds the case's "
+        "sensors and detections tables, position samples are limited to the sensor-covered "
+        "stretch and identity switches follow the detections' t_on order.",
     )
     p.add_argument("result_dir", type=Path, help="folder with assignments/tracks/trajectories")
-    p.add_argument("--truth", type=Path, required=True, help="folder with the truth_* tables")
+    p.add_argument(
+        "--truth",
+        type=Path,
+        required=True,
+        metavar="TRUTH_DIR",
+        help="folder with the truth_* tables (a case folder)",
+    )
+    p.add_argument(
+        "--layout",
+        type=Path,
+        metavar="SENSORS",
+        help="sensor layout (default: TRUTH_DIR/sensors.csv or .parquet when present)",
+    )
     p.add_argument(
         "--gate",
         type=float,
         default=5.0,
+        metavar="M",
         help="position gate for the MOT metrics, metres (default 5)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")

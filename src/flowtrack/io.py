@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import tempfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -52,7 +53,7 @@ class ContractError(ValueError):
 # --------------------------------------------------------------------------- column parsing
 
 
-def _fail_first(mask: np.ndarray, file, column: str, describe: Callable[[int], str]) -> None:
+def _fail_first(mask: np.ndarray, file, column: str | None, describe: Callable[[int], str]) -> None:
     """Raise for the first row where ``mask`` holds."""
     bad = np.flatnonzero(mask)
     if bad.size:
@@ -65,14 +66,14 @@ def _raw(series: pd.Series, i: int) -> str:
     return repr(series.iloc[i])
 
 
-def _floats(df: pd.DataFrame, column: str, file) -> np.ndarray:
+def _floats(df: pd.DataFrame, column: str, file, what: str = "a number") -> np.ndarray:
     s = df[column]
     if pd.api.types.is_numeric_dtype(s) and not pd.api.types.is_bool_dtype(s):
         values = s.to_numpy(dtype=float, na_value=np.nan)
     else:
         values = pd.to_numeric(s, errors="coerce").to_numpy(dtype=float, na_value=np.nan)
         unparsed = np.isnan(values) & ~_blank(s)
-        _fail_first(unparsed, file, column, lambda i: f"not a number: {_raw(s, i)}")
+        _fail_first(unparsed, file, column, lambda i: f"not {what}: {_raw(s, i)}")
     _fail_first(np.isnan(values), file, column, lambda i: "missing value (empty or NaN)")
     _fail_first(~np.isfinite(values), file, column, lambda i: f"not finite: {values[i]}")
     return values
@@ -92,8 +93,12 @@ def _ints(df: pd.DataFrame, column: str, file) -> np.ndarray:
 
 
 def _times(df: pd.DataFrame, column: str, file) -> np.ndarray:
-    """Float seconds; ISO-8601 strings become seconds since the Unix epoch (UTC)."""
+    """Float seconds; ISO-8601 strings and datetimes become seconds since the Unix epoch (UTC)."""
     s = df[column]
+    if pd.api.types.is_datetime64_any_dtype(s):  # Parquet timestamps
+        stamps = s.dt.tz_localize("UTC") if s.dt.tz is None else s.dt.tz_convert("UTC")
+        _fail_first(stamps.isna().to_numpy(), file, column, lambda i: "missing value (NaT)")
+        return _epoch_seconds(stamps)
     if pd.api.types.is_numeric_dtype(s) and not pd.api.types.is_bool_dtype(s):
         return _floats(df, column, file)
     numeric = pd.to_numeric(s, errors="coerce")
@@ -102,9 +107,15 @@ def _times(df: pd.DataFrame, column: str, file) -> np.ndarray:
         bad = stamps.isna().to_numpy()
         _fail_first(bad & _blank(s), file, column, lambda i: "missing value (empty or NaN)")
         _fail_first(bad, file, column, lambda i: f"not an ISO-8601 time: {_raw(s, i)}")
-        epoch = pd.Timestamp(0, tz="UTC")
-        return ((stamps - epoch) / pd.Timedelta(seconds=1)).to_numpy(dtype=float)
-    return _floats(df, column, file)
+        return _epoch_seconds(stamps)
+    return _floats(df, column, file, what="a time (seconds or ISO-8601)")
+
+
+def _epoch_seconds(stamps: pd.Series) -> np.ndarray:
+    """Seconds since 1970-01-01 UTC, rounded once (whole seconds and the fraction apart)."""
+    ns = ((stamps - pd.Timestamp(0, tz="UTC")) // pd.Timedelta(1, "ns")).to_numpy(dtype=np.int64)
+    whole, frac = np.divmod(ns, 10**9)
+    return whole.astype(float) + frac / 1e9
 
 
 def _ids(df: pd.DataFrame, column: str, file, *, allow_empty: bool = False) -> np.ndarray:
@@ -149,12 +160,14 @@ def _read_frame(path, id_columns: tuple[str, ...]) -> pd.DataFrame:
     if path.stat().st_size == 0 or not path.read_bytes()[:4096].strip():
         raise ContractError(path, "empty file: no header and no rows")
     try:
-        return pd.read_csv(
+        df = pd.read_csv(
             path,
             dtype={c: str for c in id_columns},
             keep_default_na=False,
             na_values=["", "NaN", "nan", "NA"],
             skipinitialspace=True,
+            # Blank lines are kept so that row numbers match the file's data rows.
+            skip_blank_lines=False,
         )
     except pd.errors.ParserError as exc:
         match = re.search(r"line (\d+)", str(exc))
@@ -162,6 +175,10 @@ def _read_frame(path, id_columns: tuple[str, ...]) -> pd.DataFrame:
         raise ContractError(path, f"malformed CSV ({exc})".replace("\n", " "), row=row) from exc
     except (UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
         raise ContractError(path, f"not a readable CSV file ({exc})") from exc
+    empty = df.isna().all(axis=1).to_numpy()
+    n_rows = len(df) - int(np.argmin(empty[::-1])) if not empty.all() else 0
+    _fail_first(empty[:n_rows], path, None, lambda i: "blank line (every field empty)")
+    return df.iloc[:n_rows]
 
 
 def _require(df: pd.DataFrame, columns: tuple[str, ...], file) -> None:
@@ -256,8 +273,11 @@ def read_detections(path, sensors: pd.DataFrame | None = None) -> pd.DataFrame:
     return out
 
 
-def read_truth_detections(path) -> pd.DataFrame:
-    """Read ``truth_detections.csv``: ``det_id``, ``vehicle_id`` (empty if false), ``kind``."""
+def read_truth_detections(path, det_ids: np.ndarray | None = None) -> pd.DataFrame:
+    """Read ``truth_detections.csv``: ``det_id``, ``vehicle_id`` (empty if false), ``kind``.
+
+    With ``det_ids`` (the case's detections), unknown and missing detections are errors.
+    """
     df = _read_frame(path, ("det_id", "vehicle_id", "kind"))
     _require(df, ("det_id", "vehicle_id", "kind"), path)
     out = df.copy()
@@ -285,6 +305,8 @@ def read_truth_detections(path) -> pd.DataFrame:
         lambda i: f"a {kind[i]!r} detection needs a vehicle_id",
     )
     out["vehicle_id"], out["kind"] = vehicle, kind
+    if det_ids is not None:
+        _check_covers(out["det_id"].to_numpy(), det_ids, path)
     return out
 
 
@@ -332,18 +354,22 @@ def read_assignments(path, det_ids: np.ndarray | None = None) -> pd.DataFrame:
     _unique(out["det_id"].to_numpy(), path, "det_id")
     out["track_id"] = _ids(df, "track_id", path, allow_empty=True)
     if det_ids is not None:
-        ids = out["det_id"].to_numpy()
-        known = pd.Index(det_ids).get_indexer(ids) >= 0
-        _fail_first(~known, path, "det_id", lambda i: f"detection {ids[i]!r} is not in the input")
-        if len(ids) != len(det_ids):
-            absent = np.asarray(det_ids)[pd.Index(ids).get_indexer(det_ids) < 0]
-            raise ContractError(
-                path,
-                f"{absent.size} input detections have no row, e.g. "
-                f"{absent[0]!r}; write one row per detection",
-                column="det_id",
-            )
+        _check_covers(out["det_id"].to_numpy(), det_ids, path)
     return out
+
+
+def _check_covers(ids: np.ndarray, det_ids, path) -> None:
+    """``ids`` (unique) must be exactly the detections ``det_ids``, in any order."""
+    known = pd.Index(det_ids).get_indexer(ids) >= 0
+    _fail_first(~known, path, "det_id", lambda i: f"detection {ids[i]!r} is not in the input")
+    if len(ids) != len(det_ids):
+        absent = np.asarray(det_ids)[pd.Index(ids).get_indexer(det_ids) < 0]
+        raise ContractError(
+            path,
+            f"{absent.size} input detections have no row, e.g. "
+            f"{str(absent[0])!r}; write one row per detection",
+            column="det_id",
+        )
 
 
 def read_tracks(path) -> pd.DataFrame:
@@ -398,11 +424,14 @@ class Truth:
     trajectories: pd.DataFrame | None
 
 
-def read_truth(folder) -> Truth:
-    """Read the ``truth_*`` tables of a case folder."""
+def read_truth(folder, det_ids: np.ndarray | None = None) -> Truth:
+    """Read the ``truth_*`` tables of a case folder.
+
+    With ``det_ids`` (the case's detections), ``truth_detections`` must list exactly those.
+    """
     trajectories = find_table(folder, "truth_trajectories", required=False)
     return Truth(
-        detections=read_truth_detections(find_table(folder, "truth_detections")),
+        detections=read_truth_detections(find_table(folder, "truth_detections"), det_ids),
         vehicles=read_truth_vehicles(find_table(folder, "truth_vehicles")),
         trajectories=read_truth_trajectories(trajectories) if trajectories else None,
     )
@@ -459,8 +488,10 @@ def write_table(frame: pd.DataFrame, path) -> Path:
 def write_tables(tables: Mapping[object, pd.DataFrame]) -> list[Path]:
     """Write several tables so that either all of them are replaced or none is.
 
-    Each table goes to a temporary file beside its destination; only when every one has
-    been written completely are they renamed into place.
+    Each table goes to a temporary file beside its destination (flushed to disk); only when
+    every one has been written completely are they renamed into place. Should a rename
+    fail, the files already replaced are restored from hard-linked backups. No temporary
+    file is left behind either way.
     """
     staged: list[tuple[Path, Path]] = []
     try:
@@ -472,18 +503,45 @@ def write_tables(tables: Mapping[object, pd.DataFrame]) -> list[Path]:
             staged.append((Path(tmp), path))
             if path.suffix == ".parquet":
                 frame.to_parquet(tmp, index=False)
+                with open(tmp, "rb+") as fh:
+                    os.fsync(fh.fileno())
             else:
                 with open(tmp, "w", newline="", encoding="utf-8") as fh:
                     frame.to_csv(fh, index=False, lineterminator="\n")
                     fh.flush()
                     os.fsync(fh.fileno())
-    except BaseException:
+        _replace_all(staged)
+    finally:
         for tmp, _ in staged:
             tmp.unlink(missing_ok=True)
-        raise
-    for tmp, path in staged:
-        os.replace(tmp, path)
     return [path for _, path in staged]
+
+
+def _replace_all(staged: list[tuple[Path, Path]]) -> None:
+    """Rename every temporary file onto its destination, or restore every destination."""
+    done: list[tuple[Path, Path | None]] = []  # destination, backup of what it held
+    try:
+        for tmp, path in staged:
+            backup = None
+            if path.exists():
+                backup = tmp.with_suffix(".bak")
+                try:
+                    os.link(path, backup)
+                except OSError:  # a filesystem without hard links
+                    shutil.copy2(path, backup)
+            done.append((path, backup))
+            os.replace(tmp, path)
+    except BaseException:
+        for path, backup in reversed(done):
+            if backup is not None:
+                os.replace(backup, path)
+            else:
+                path.unlink(missing_ok=True)
+        raise
+    finally:
+        for _, backup in done:
+            if backup is not None:
+                backup.unlink(missing_ok=True)
 
 
 def write_result(folder, result: Result, *, suffix: str = ".csv") -> list[Path]:
