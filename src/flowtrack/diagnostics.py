@@ -134,7 +134,8 @@ class Survey:
         """A readable report."""
         counts = self.sensors["n_detections"]
         lines = [
-            f"{self.n_sensors} sensors on {self.n_lines} lane lines ({self.n_lanes} lanes), "
+            f"{self.n_sensors} sensors on {self.n_lines} lane lines "
+            f"({self.n_lanes} lane{'' if self.n_lanes == 1 else 's'}), "
             f"{self.n_detections} detections",
             f"time span {_num(self.t_first)} s to {_num(self.t_last)} s ({_num(self.span_s)} s)",
             "detections per sensor: "
