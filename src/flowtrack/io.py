@@ -126,15 +126,17 @@ def _ids(df: pd.DataFrame, column: str, file, *, allow_empty: bool = False) -> n
 
 
 def _unique(values: np.ndarray, file, column: str) -> None:
-    dup = pd.Index(values).duplicated()
+    codes, uniques = pd.factorize(values)
+    if len(uniques) == len(values):
+        return
+    _, first = np.unique(codes, return_index=True)
+    dup = np.ones(len(values), dtype=bool)
+    dup[first] = False
     _fail_first(
         dup,
         file,
         column,
-        lambda i: (
-            f"duplicate {column} {values[i]!r} "
-            f"(first at row {int(np.flatnonzero(values == values[i])[0]) + 1})"
-        ),
+        lambda i: f"duplicate {column} {values[i]!r} (first at row {first[codes[i]] + 1})",
     )
 
 
@@ -360,6 +362,8 @@ def read_assignments(path, det_ids: np.ndarray | None = None) -> pd.DataFrame:
 
 def _check_covers(ids: np.ndarray, det_ids, path) -> None:
     """``ids`` (unique) must be exactly the detections ``det_ids``, in any order."""
+    if len(ids) == len(det_ids) and np.array_equal(ids, np.asarray(det_ids, dtype=object)):
+        return  # the common case: both tables list the detections in the same order
     known = pd.Index(det_ids).get_indexer(ids) >= 0
     _fail_first(~known, path, "det_id", lambda i: f"detection {ids[i]!r} is not in the input")
     if len(ids) != len(det_ids):
