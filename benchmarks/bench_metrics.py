@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import time
@@ -251,13 +252,15 @@ def main(argv=None) -> None:
     payload = {
         "benchmark": "bench_metrics",
         "machine": {
+            "load_average_1_5_15": os.getloadavg(),
+            "cpus": os.cpu_count(),
             "platform": platform.platform(),
             "python": platform.python_version(),
             "processor": platform.processor(),
             "numpy": np.__version__,
             "pandas": pd.__version__,
         },
-        "params": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+        "params": {k: v for k, v in vars(args).items() if k != "out"},
         "build_s": build_s,
         "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
         "rows": rows,

@@ -71,7 +71,8 @@ position IDF1 can only rise: the halves of a cut id may match different partners
 ``mot_split_ids`` reports how many ids were cut (0 means the figures are exact). On ten
 minutes of the benchmark's dense synthetic traffic (1,333 vehicles, 1,677 tracks, one
 component), cutting 305 ids changed no figure in the fifth decimal; cutting 580 raised
-``pos_idf1`` and ``hota`` by 0.002, cutting 1,460 by 0.006.
+``pos_idf1`` and ``hota`` by 0.002, cutting 1,460 by 0.006. The benchmark's hour
+(``benchmarks/bench_metrics.py``: 8,000 vehicles, 10,070 tracks) cuts 2,289 of 18,070 ids.
 
 Time order of detections (for ``id_switches``) comes from ``t_on`` when ``detections`` are
 passed, otherwise from the row order of ``truth_detections``, which the contract's writers
