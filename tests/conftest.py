@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
-import pytest
 
 from flowtrack import io
 
@@ -61,8 +60,3 @@ def make_result(truth: io.Truth, tracks: dict[str, list[str]], trajectories=None
             }
         )
     return io.Result(assignments, table, trajectories)
-
-
-@pytest.fixture
-def rng():
-    return np.random.default_rng(20260101)

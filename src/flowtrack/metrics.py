@@ -271,8 +271,8 @@ def evaluate(
     Raises
     ------
     ValueError
-        When the assignments name a detection that is not in the truth, or ``gate_m`` is
-        not positive.
+        When the assignments name a detection that is not in the truth, a truth detection
+        is missing from ``detections``, or ``gate_m`` is not positive.
     """
     if not gate_m > 0:
         raise ValueError(f"gate_m must be positive metres, got {gate_m}")
