@@ -489,8 +489,19 @@ def write_table(frame: pd.DataFrame, path) -> Path:
     return write_tables({path: frame})[0]
 
 
-def write_tables(tables: Mapping[object, pd.DataFrame]) -> list[Path]:
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _current_umask()
+
+
+def write_tables(tables: Mapping[object, pd.DataFrame | str]) -> list[Path]:
     """Write several tables so that either all of them are replaced or none is.
+
+    A ``str`` value is written as UTF-8 text (a configuration beside the tables).
 
     Each table goes to a temporary file beside its destination (flushed to disk); only when
     every one has been written completely are they renamed into place. Should a rename
@@ -503,9 +514,16 @@ def write_tables(tables: Mapping[object, pd.DataFrame]) -> list[Path]:
             path = Path(path)
             path.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+            # mkstemp makes the file private (0600); a result is an ordinary file.
+            os.fchmod(fd, 0o666 & ~_UMASK)
             os.close(fd)
             staged.append((Path(tmp), path))
-            if path.suffix == ".parquet":
+            if isinstance(frame, str):
+                with open(tmp, "w", encoding="utf-8") as fh:
+                    fh.write(frame)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+            elif path.suffix == ".parquet":
                 frame.to_parquet(tmp, index=False)
                 with open(tmp, "rb+") as fh:
                     os.fsync(fh.fileno())
@@ -577,12 +595,18 @@ class Case:
 
 
 def write_case(
-    folder, sensors: pd.DataFrame, detections: pd.DataFrame, truth: Truth | None = None
+    folder,
+    sensors: pd.DataFrame,
+    detections: pd.DataFrame,
+    truth: Truth | None = None,
+    extra: Mapping[str, str] | None = None,
 ) -> list[Path]:
     """Write ``sensors``, ``detections`` and the ``truth_*`` tables into ``folder`` at once
-    (all of them are replaced or none is; see :func:`write_tables`)."""
+    (all of them are replaced or none is; see :func:`write_tables`), with ``extra`` text
+    files (name → content) in the same transaction."""
     folder = Path(folder)
     tables = {folder / "sensors.csv": sensors, folder / "detections.csv": detections}
+    tables.update({folder / name: text for name, text in (extra or {}).items()})
     if truth is not None:
         tables[folder / "truth_detections.csv"] = truth.detections
         tables[folder / "truth_vehicles.csv"] = truth.vehicles

@@ -18,8 +18,6 @@ from __future__ import annotations
 import ast
 import inspect
 import json
-import os
-import tempfile
 import time
 import tomllib
 import types
@@ -345,16 +343,13 @@ class Simulation:
 
     def write(self, folder) -> list[Path]:
         """Write the case into ``folder`` (all tables or none) plus ``simulation.toml``."""
-        paths = io.write_case(folder, self.sensors, self.detections, self.truth)
-        target = Path(folder) / "simulation.toml"
-        fd, tmp = tempfile.mkstemp(prefix=".simulation.", suffix=".tmp", dir=folder)
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(config_text(self.config))
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; a case file is not
-        os.replace(tmp, target)
-        return [*paths, target]
+        return io.write_case(
+            folder,
+            self.sensors,
+            self.detections,
+            self.truth,
+            extra={"simulation.toml": config_text(self.config)},
+        )
 
 
 def simulate(config: SimulationConfig | None = None, **settings) -> Simulation:
