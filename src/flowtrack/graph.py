@@ -13,7 +13,8 @@ Edges, in this order (so that the first ``3 n`` edges are addressed by detection
 - ``ENTRY`` ``source → in_i`` (edges ``n .. 2n−1``), cost ``−costs.entry_loglik``: the better of
   a track that starts at the road's start or the window's start, after the sensors of its lane
   it would have passed inside the window went undetected, and a track that starts anywhere
-  (a break, ``p_break``).
+  (a break, ``p_break``). A *carried* detection (``build_graph(carried=...)``), where a track
+  decided in an earlier window goes on, has a forced entry instead and no link into it.
 - ``EXIT`` ``out_i → sink`` (edges ``2n .. 3n−1``), cost ``−costs.exit_loglik``, the same at the
   road's end and the window's end.
 - ``LINK`` ``out_i → in_j``: detection ``j`` can follow ``i`` in one vehicle. Along each lane's
@@ -563,6 +564,7 @@ def build_graph(
     window: tuple[float, float] | None = None,
     predictor: LinkPredictor | None = None,
     features: pd.DataFrame | None = None,
+    carried: np.ndarray | None = None,
 ) -> FlowGraph:
     """Build the time-space graph of a set of detections.
 
@@ -587,6 +589,13 @@ def build_graph(
     features : DataFrame, optional
         :func:`features.detection_features` of ``detections`` if already computed (with
         ``model.effective_length_m``).
+    carried : array of int, optional
+        Detections that start a track carried in from earlier decisions (the last detection
+        a previous window committed to it, :mod:`flowtrack.windows`). Such a track must go
+        on or exit: no link enters a carried detection, and its ``ENTRY`` edge, which stands
+        for the flow already carried into it, costs ``−(exit cost + 1 nat)`` so that every
+        optimum takes it — the optima of a supply of one unit at the detection, kept as a
+        circulation. The objective then includes ``Σ −(exit cost + 1)`` over them.
 
     Returns
     -------
@@ -608,6 +617,11 @@ def build_graph(
         return _assemble(n, (empty,) * 6, (empty,) * 4, window, max_skip)
     predictor = predictor or DetectionPrior(features, layout, model)
     ends = _entry_exit_loglik(model, layout, features, predictor.speed_mps, window)
+    is_carried = np.zeros(n, dtype=bool)
+    if carried is not None:
+        is_carried[np.asarray(carried, dtype=np.int64)] = True
+        ends[0][is_carried] = 1.0 - ends[1][is_carried]
+        ends[2][is_carried] = 0
     entry, exit_ = ends[0], ends[1]
     entry_floor = float(costs.entry_loglik(model, np.zeros(1), False)[0])
     pairs = sensor_pairs(layout, int(max_skip))
@@ -618,7 +632,7 @@ def build_graph(
             scores = link_scores(model, features, predictor, src, tgt, miss)
             total = scores["total"].to_numpy()
             # Exact pruning: a link no better than an exit and an entry is never optimal.
-            good = np.isfinite(total) & (total > exit_[src] + entry[tgt])
+            good = np.isfinite(total) & (total > exit_[src] + entry[tgt]) & ~is_carried[tgt]
             lane = scores["target_lane"].to_numpy()
             kept.append(
                 (

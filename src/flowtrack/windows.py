@@ -1,0 +1,450 @@
+r"""Sliding time windows: the global tracker on recordings of any length.
+
+One min-cost circulation over an hour of a road (a million detections) needs gigabytes and
+grows superlinearly; a window of a minute is solved in tens of milliseconds. The windowed
+tracker solves windows in time order and keeps what one decides as the next one's starting
+point, so that the result is the single global optimum's wherever the decisions are local.
+
+Windows
+-------
+Window ``k`` spans ``[s_k, s_k + window_s]`` with ``s_k = origin + k (window_s − overlap_s)``
+(:func:`window_grid`); consecutive windows overlap by ``overlap_s``. Defaults: 60 s windows,
+20 s overlap. The grid's first window contains the data's first detection, the last one
+its last detection.
+
+Commit. Window ``k`` commits its decisions up to the middle of its overlap with the next,
+``c_k = s_k + window_s − overlap_s / 2``; the last window commits everything. What it decides
+after ``c_k`` (the other half of the overlap) is only look-ahead: it is decided again, with
+more data, by the next window. Committing means fixing which track each detection with
+``t_on ≤ c_k`` belongs to, or that it is false, and the links among those detections; a link
+to a later detection is never committed. A track's committed part is the prefix of its chain
+(in the road's ``(x, line)`` order) whose detections all have ``t_on ≤ c_k``: a zero-length
+hop between two lines of one cross-section may go back in time by a few timing sigmas, and a
+detection stays open until the one before it in its track is committed.
+
+Carry. Every committed track is carried forward by its *head*, its last committed detection:
+the next window's graph holds the heads and the detections not committed yet, and nothing
+else. A head must go on or exit (:func:`flowtrack.graph.build_graph` ``carried=``): no entry
+into it, no link into it, its links to open detections scored as in the global graph, its exit
+at the usual cost. A head whose track exits in one window is offered again to the next, until
+it is too old to reach any open detection (the largest feasible travel time of a sensor pair,
+``dx / v_min``), so that stopped traffic — a vehicle between two sensors for minutes — is never
+cut. Carried tracks keep their identity; new tracks get new ones.
+
+Entries and exits. Every detection's entry is priced against the *data's* start, not the
+window's: a vehicle already on the road at a window's start is a carried track, so a cheap
+start at ``s_k`` would only invite breaking carried tracks at the window edge. Exits are
+priced against the window's end (the data's end for the last window): a track cut by the
+window's end is not a break, which is the look-ahead's only approximation.
+
+Consequences. A window covering all the data is the single global circulation
+(:class:`flowtrack.flow.FlowTracker`), edge for edge. The speed prior of the link scores
+(:func:`flowtrack.features.local_speed`) is taken once over all the data, so a detection's
+links are scored alike in every window and on every grid. With a ``window_s`` that
+holds a vehicle's interactions and an overlap that looks far enough ahead, moving the grid
+changes few decisions (``benchmarks/bench_windows.py`` measures it).
+
+Parallel windows. With ``n_jobs = 2`` the windows are cut into consecutive runs solved by two
+processes at once, the second run starting with nothing carried. Its result is then repaired
+in order: the windows at the start of the second run are solved again with the first run's
+carried heads until the open state (the heads offered to the next window) equals the one the
+second run reached on its own at the same commit time; from there on every later window's
+input, hence its decision, is the same, and its labels are taken over with their track
+identities mapped. The result is identical to the sequential run's (tested).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from flowtrack import costs
+from flowtrack.costs import LinkModel
+from flowtrack.features import detection_features, local_speed
+from flowtrack.graph import DetectionPrior, build_graph, sensor_pairs, track_labels
+from flowtrack.layout import Layout
+from flowtrack.solvers import solve_flow
+
+WINDOW_S = 60.0
+"""Default window length, s."""
+
+OVERLAP_S = 20.0
+"""Default overlap of consecutive windows, s (half of it is look-ahead after the commit)."""
+
+
+def window_grid(
+    t_start: float,
+    t_end: float,
+    window_s: float = WINDOW_S,
+    overlap_s: float = OVERLAP_S,
+    origin_s: float | None = None,
+) -> pd.DataFrame:
+    """The windows covering ``[t_start, t_end]`` and their commit times.
+
+    Parameters
+    ----------
+    t_start, t_end : float
+        First and last detection time, s.
+    window_s : float
+        Window length, s (> 0).
+    overlap_s : float
+        Overlap of consecutive windows, s (``0 ≤ overlap_s < window_s``).
+    origin_s : float, optional
+        A window start of the grid, s (its phase); default ``t_start``.
+
+    Returns
+    -------
+    DataFrame
+        ``start``, ``end`` and ``commit`` (s), one row per window in time order:
+        ``start = origin + k (window_s − overlap_s)``, ``end = start + window_s``,
+        ``commit = end − overlap_s / 2`` and ``inf`` for the last window. The first window
+        is the last one starting at or before ``t_start``; the last is the first ending at
+        or after ``t_end``.
+    """
+    window_s, overlap_s = float(window_s), float(overlap_s)
+    if not window_s > 0:
+        raise ValueError(f"window_s must be positive, got {window_s}")
+    if not 0 <= overlap_s < window_s:
+        raise ValueError(f"overlap_s must be in [0, window_s), got {overlap_s}")
+    origin = float(t_start if origin_s is None else origin_s)
+    stride = window_s - overlap_s
+    first = int(np.floor((t_start - origin) / stride))
+    last = max(int(np.ceil((t_end - origin - window_s) / stride)), first)
+    start = origin + stride * np.arange(first, last + 1)
+    end = start + window_s
+    commit = end - 0.5 * overlap_s
+    commit[-1] = np.inf
+    return pd.DataFrame({"start": start, "end": end, "commit": commit})
+
+
+def assignment_changes(labels_a: np.ndarray, labels_b: np.ndarray, t_on: np.ndarray) -> float:
+    """Share of detections assigned differently by two labellings of the same detections.
+
+    A detection's assignment is what precedes it in its track — the previous detection of
+    the same label in ``(t_on, row)`` order, "first of a track", or "false" for a negative
+    label — so the measure ignores how the tracks are numbered and counts a cut or a joined
+    track once, at the detection where it happens.
+
+    Parameters
+    ----------
+    labels_a, labels_b : int arrays (n,)
+        Track labels, negative for false detections.
+    t_on : float array (n,)
+        Detection times, s.
+
+    Returns
+    -------
+    float
+        Changed share in ``[0, 1]`` (0 for no detections).
+    """
+
+    def predecessor(labels: np.ndarray) -> np.ndarray:
+        labels = np.asarray(labels)
+        out = np.full(labels.size, -2, dtype=np.int64)  # -2: false, -1: first of a track
+        rows = np.flatnonzero(labels >= 0)
+        rows = rows[np.lexsort((rows, t_on[rows], labels[rows]))]
+        same = labels[rows][1:] == labels[rows][:-1]
+        out[rows] = -1
+        out[rows[1:][same]] = rows[:-1][same]
+        return out
+
+    t_on = np.asarray(t_on, dtype=float)
+    if t_on.size == 0:
+        return 0.0
+    return float(np.mean(predecessor(labels_a) != predecessor(labels_b)))
+
+
+# --------------------------------------------------------------------------- the sequence
+
+
+@dataclass
+class _Problem:
+    """Everything the windows share: features sorted by time and the fixed link settings."""
+
+    features: pd.DataFrame
+    layout: Layout
+    model: LinkModel
+    solver: str | None
+    max_skip: int
+    speed: np.ndarray  # local speed of every detection, m/s
+    t_sorted: np.ndarray  # t_on in time order
+    by_time: np.ndarray  # detection indices in time order
+    rank: np.ndarray  # (x, line) rank of each detection's sensor
+    reach_s: float  # largest feasible gap between two linked detections, s
+    span: tuple[float, float]  # first and last t_on
+    grid: pd.DataFrame
+
+
+@dataclass
+class _State:
+    """What is decided: labels of committed detections and the heads carried forward."""
+
+    labels: np.ndarray  # global track id per detection, −1 false or undecided
+    committed: np.ndarray  # bool per detection
+    heads: np.ndarray  # detection indices of the heads, sorted
+    first_open: int  # position in time order before which everything is committed
+    next_id: int
+
+    def copy(self) -> _State:
+        return _State(
+            self.labels.copy(),
+            self.committed.copy(),
+            self.heads.copy(),
+            self.first_open,
+            self.next_id,
+        )
+
+
+def _problem(detections, layout, model, solver, max_skip, window_s, overlap_s, origin_s):
+    features = detection_features(detections, layout, model.effective_length_m)
+    features = features.reset_index(drop=True)
+    t = features["t_on"].to_numpy(dtype=float)
+    by_time = np.argsort(t, kind="stable")
+    pairs = sensor_pairs(layout, max_skip)
+    dx = layout.x_m[pairs["b"].to_numpy()] - layout.x_m[pairs["a"].to_numpy()]
+    reach = float(np.max(costs.travel_time_bounds(model, dx)[1], initial=0.0))
+    order = np.lexsort((layout.line, layout.x_m))
+    sensor_rank = np.empty(layout.n_sensors, dtype=np.int64)
+    sensor_rank[order] = np.arange(layout.n_sensors)
+    span = (float(t.min()), float(t.max())) if t.size else (0.0, 0.0)
+    return _Problem(
+        features=features,
+        layout=layout,
+        model=model,
+        solver=solver,
+        max_skip=max_skip,
+        speed=local_speed(features, v_min_mps=model.v_min_mps, v_max_mps=model.v_max_mps),
+        t_sorted=t[by_time],
+        by_time=by_time,
+        rank=sensor_rank[features["sensor"].to_numpy()],
+        reach_s=reach,
+        span=span,
+        grid=window_grid(*span, window_s, overlap_s, origin_s),
+    )
+
+
+def _empty_state(n: int) -> _State:
+    return _State(
+        labels=np.full(n, -1, dtype=np.int64),
+        committed=np.zeros(n, dtype=bool),
+        heads=np.zeros(0, dtype=np.int64),
+        first_open=0,
+        next_id=0,
+    )
+
+
+def _solve_window(p: _Problem, state: _State, k: int) -> dict:
+    """Solve window ``k`` from ``state`` and commit its decisions into ``state``.
+
+    Returns the window's record (sizes and timings).
+    """
+    start_clock = time.perf_counter()
+    w = p.grid.iloc[k]
+    last = k == len(p.grid) - 1
+    hi = int(np.searchsorted(p.t_sorted, w["end"], side="right")) if not last else p.t_sorted.size
+    span_rows = p.by_time[state.first_open : hi]
+    open_ = ~state.committed[span_rows]
+    free = np.sort(span_rows[open_])
+    state.first_open += int(np.argmax(open_)) if free.size else span_rows.size
+    record = {"window": k, "start": w["start"], "end": w["end"], "commit": w["commit"]}
+    t = p.features["t_on"].to_numpy()
+    if free.size:
+        state.heads = state.heads[t[state.heads] >= t[free].min() - p.reach_s]
+    record.update(free=int(free.size), carried=int(state.heads.size))
+    if free.size == 0:
+        return {**record, "edges": 0, "tracks": 0, "build_s": 0.0, "solve_s": 0.0}
+
+    rows = np.concatenate([state.heads, free])
+    order = np.argsort(rows, kind="stable")
+    rows = rows[order]
+    carried = np.flatnonzero(order < state.heads.size)
+    features = p.features.iloc[rows].reset_index(drop=True)
+    predictor = DetectionPrior(features, p.layout, p.model, speed_mps=p.speed[rows])
+    end = p.span[1] if last else min(float(w["end"]), p.span[1])
+    # build_graph reads the detections only to compute features, which are given.
+    graph = build_graph(
+        features,
+        p.layout,
+        p.model,
+        max_skip=p.max_skip,
+        window=(p.span[0], end),
+        predictor=predictor,
+        features=features,
+        carried=carried,
+    )
+    built = time.perf_counter()
+    solution = solve_flow(graph, p.solver)
+    solved = time.perf_counter()
+    local = track_labels(graph, solution.flow).astype(np.int64)
+    _commit(p, state, rows, local, carried, float(w["commit"]))
+    return {
+        **record,
+        "edges": graph.n_edges,
+        "tracks": solution.n_tracks,
+        "build_s": built - start_clock,
+        "solve_s": solved - built,
+    }
+
+
+def _commit(p: _Problem, state: _State, rows, local, carried, commit: float) -> None:
+    """Give the window's tracks their identities and fix what lies before ``commit``."""
+    n_local = int(local.max(initial=-1)) + 1
+    identity = np.full(n_local, -1, dtype=np.int64)
+    identity[local[carried]] = state.labels[rows[carried]]
+    new = np.flatnonzero(identity < 0)
+    identity[new] = state.next_id + np.arange(new.size)
+    state.next_id += int(new.size)
+
+    t = p.features["t_on"].to_numpy()[rows]
+    tracked = np.flatnonzero(local >= 0)
+    # Each track's chain in (x, line) order; it is committed up to its first late detection.
+    chain = tracked[np.lexsort((p.rank[rows[tracked]], local[tracked]))]
+    is_late = t[chain] > commit
+    late = np.cumsum(is_late)
+    group_start = np.r_[True, local[chain][1:] != local[chain][:-1]]
+    late_before_group = np.maximum.accumulate(np.where(group_start, late - is_late, 0))
+    done = chain[late == late_before_group]
+    false = np.flatnonzero((local < 0) & (t <= commit))
+    state.labels[rows[done]] = identity[local[done]]
+    state.committed[rows[done]] = True
+    state.committed[rows[false]] = True
+    # The head of a track is its last committed detection in chain order.
+    is_last = np.r_[local[done][1:] != local[done][:-1], True][: done.size]
+    state.heads = np.sort(rows[done[is_last]])
+
+
+# --------------------------------------------------------------------------- the estimator
+
+
+class WindowedFlowTracker:
+    """The global min-cost-flow tracker over sliding time windows (see the module docstring).
+
+    Parameters
+    ----------
+    model : LinkModel, optional
+        The shared link likelihood's parameters; ``LinkModel()`` if omitted.
+    solver : str, optional
+        A :data:`flowtrack.solvers.SOLVERS` name (``ortools``, ``networkx``, ``highs``,
+        ``clarabel``); the first installed one if omitted.
+    window_s : float
+        Window length, s. Default 60.
+    overlap_s : float
+        Overlap of consecutive windows, s; the commit time is in its middle. Default 20.
+    max_skip : int
+        Most sensors of a lane's sequence a link may skip (missed detections). Default 3.
+    origin_s : float, optional
+        Phase of the window grid: a window starts here (s). Default the first ``t_on``.
+    n_jobs : int
+        Processes solving windows at once (1 or 2, see the module docstring); the result does
+        not depend on it. Default 1.
+    progress : callable, optional
+        Called as ``progress(done, total)`` (windows) as the windows are decided.
+
+    Attributes
+    ----------
+    labels_ : int64 array (n_detections,)
+        Track of each detection in input row order, −1 for a detection judged false. Track
+        numbers are identities (a carried track keeps its number), not in any order.
+    n_tracks_ : int
+    features_ : DataFrame
+        :func:`flowtrack.features.detection_features` of the detections.
+    windows_ : DataFrame
+        One row per window: ``window``, ``start``, ``end``, ``commit`` (s), ``free``
+        (detections not committed before it), ``carried`` (heads it received), ``edges``,
+        ``tracks``, ``build_s`` and ``solve_s`` (wall time, s).
+    result_ : Result
+        :func:`flowtrack.tracks.build_result` of the labels.
+    timings_ : dict
+        Wall time (s): ``features``, ``build`` and ``solve`` (sums over windows), ``windows``
+        (the windows' wall time, less than build + solve when ``n_jobs = 2``), ``result``,
+        ``total``.
+    """
+
+    def __init__(
+        self,
+        model: LinkModel | None = None,
+        solver: str | None = None,
+        window_s: float = WINDOW_S,
+        overlap_s: float = OVERLAP_S,
+        max_skip: int = 3,
+        origin_s: float | None = None,
+        n_jobs: int = 1,
+        progress=None,
+    ):
+        self.model = model
+        self.solver = solver
+        self.window_s = window_s
+        self.overlap_s = overlap_s
+        self.max_skip = max_skip
+        self.origin_s = origin_s
+        self.n_jobs = n_jobs
+        self.progress = progress
+
+    def fit(self, detections: pd.DataFrame, layout: Layout | pd.DataFrame) -> WindowedFlowTracker:
+        """Track the detections window by window.
+
+        Parameters
+        ----------
+        detections : DataFrame
+            The contract's detections (:func:`flowtrack.io.read_detections`).
+        layout : Layout or DataFrame
+            The sensor geometry, or the sensors table it is built from.
+
+        Returns
+        -------
+        self
+        """
+        from flowtrack.tracks import build_result
+
+        if not isinstance(layout, Layout):
+            layout = Layout.from_frame(layout)
+        begin = time.perf_counter()
+        p = _problem(
+            detections,
+            layout,
+            self.model or LinkModel(),
+            self.solver,
+            int(self.max_skip),
+            self.window_s,
+            self.overlap_s,
+            self.origin_s,
+        )
+        featured = time.perf_counter()
+        state, records = _run(p, int(self.n_jobs), self.progress)
+        decided = time.perf_counter()
+        self.features_ = p.features
+        self.labels_ = state.labels
+        self.n_tracks_ = int(np.unique(state.labels[state.labels >= 0]).size)
+        self.windows_ = pd.DataFrame(records)
+        self.result_ = build_result(detections, p.features, state.labels, layout.n_lanes)
+        done = time.perf_counter()
+        self.timings_ = {
+            "features": featured - begin,
+            "build": float(self.windows_["build_s"].sum()) if records else 0.0,
+            "solve": float(self.windows_["solve_s"].sum()) if records else 0.0,
+            "windows": decided - featured,
+            "result": done - decided,
+            "total": done - begin,
+        }
+        return self
+
+    def fit_predict(self, detections: pd.DataFrame, layout: Layout | pd.DataFrame) -> np.ndarray:
+        """:meth:`fit`, then return ``labels_``."""
+        return self.fit(detections, layout).labels_
+
+
+def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict]]:
+    """Decide every window of the grid; returns the final state and the window records."""
+    if n_jobs not in (1, 2):
+        raise ValueError(f"n_jobs must be 1 or 2, got {n_jobs}")
+    state = _empty_state(len(p.features))
+    records = []
+    total = len(p.grid)
+    for k in range(total):
+        records.append(_solve_window(p, state, k))
+        if progress is not None:
+            progress(k + 1, total)
+    return state, records

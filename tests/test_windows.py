@@ -1,0 +1,201 @@
+"""Sliding windows: grid, carried tracks, stitching invariants and agreement with the global
+optimum."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import make_scene
+
+from flowtrack.costs import LinkModel
+from flowtrack.flow import FlowTracker
+from flowtrack.graph import EdgeKind, build_graph
+from flowtrack.layout import Layout
+from flowtrack.simulate import simulate
+from flowtrack.solvers import solve_flow
+from flowtrack.windows import WindowedFlowTracker, assignment_changes, window_grid
+
+# Small windows so that the toy scenes (≈ 20 s of traffic) cross several boundaries.
+SMALL = {"window_s": 6.0, "overlap_s": 2.0}
+
+
+@pytest.fixture(scope="module")
+def stopgo():
+    """Five minutes of stop-and-go on 400 m of two lanes: (sensors, detections, truth)."""
+    sim = simulate(scenario="stopgo", duration_s=300.0, road={"length_m": 400.0}, seed=3)
+    return sim.sensors, sim.detections, sim.truth
+
+
+def _chain_ok(layout: Layout, detections: pd.DataFrame, labels: np.ndarray) -> bool:
+    """Every track visits sensors in strictly increasing (x, line) rank."""
+    rank = np.lexsort((layout.line, layout.x_m)).argsort()[layout.index_of(detections.sensor_id)]
+    t = detections["t_on"].to_numpy()
+    rows = np.flatnonzero(labels >= 0)
+    rows = rows[np.lexsort((t[rows], rank[rows], labels[rows]))]
+    same = labels[rows][1:] == labels[rows][:-1]
+    return bool(np.all(np.diff(rank[rows])[same] > 0))
+
+
+def test_grid_covers_the_data_and_commits_mid_overlap():
+    grid = window_grid(3.0, 250.0, 60.0, 20.0)
+    assert grid["start"].iloc[0] == 3.0 and grid["end"].iloc[-1] >= 250.0
+    assert np.allclose(np.diff(grid["start"]), 40.0)
+    assert np.allclose(grid["commit"].iloc[:-1], grid["end"].iloc[:-1] - 10.0)
+    assert np.isinf(grid["commit"].iloc[-1])
+    shifted = window_grid(3.0, 250.0, 60.0, 20.0, origin_s=33.0)
+    assert shifted["start"].iloc[0] == -7.0  # the last grid start at or before the data
+    assert len(window_grid(0.0, 10.0, 60.0, 20.0)) == 1
+    for bad in ({"window_s": 0.0}, {"overlap_s": 60.0}, {"overlap_s": -1.0}):
+        with pytest.raises(ValueError):
+            window_grid(0.0, 10.0, **{"window_s": 60.0, "overlap_s": 20.0, **bad})
+
+
+def test_carried_detections_are_forced_in_and_never_linked_into(scene):
+    _, layout, detections, _ = scene
+    carried = np.array([3, 10, 25])
+    graph = build_graph(detections, layout, carried=carried)
+    links = graph.links()
+    targets = graph.node_detection(graph.head[links])
+    assert not np.isin(targets, carried).any()
+    n = graph.n_detections
+    entry, exit_ = graph.cost[n : 2 * n], graph.cost[2 * n : 3 * n]
+    assert np.allclose(entry[carried], -exit_[carried] - 1.0)
+    flow = solve_flow(graph).flow
+    assert (flow[carried] == 1).all() and (flow[n + carried] == 1).all()
+    # Otherwise it is the plain graph, less the links into carried detections.
+    plain = build_graph(detections, layout)
+    into = np.isin(plain.node_detection(plain.head), carried) & np.isin(
+        plain.kind, [EdgeKind.LINK, EdgeKind.LANE_CHANGE]
+    )
+    assert np.array_equal(plain.tail[~into], graph.tail)
+    assert np.array_equal(plain.head[~into], graph.head)
+    same = np.ones(graph.n_edges, dtype=bool)
+    same[n + carried] = False
+    assert np.array_equal(plain.cost[~into][same], graph.cost[same])
+
+
+@pytest.mark.parametrize("kw", [{}, {"stagger_m": 7.5}])
+def test_one_window_over_everything_is_the_global_optimum(kw):
+    sensors, detections, _ = make_scene(4, n_vehicles=40, n_false=10, **kw)
+    flow = FlowTracker().fit(detections, sensors)
+    windowed = WindowedFlowTracker(window_s=1e4).fit(detections, sensors)
+    assert len(windowed.windows_) == 1
+    assert np.array_equal(flow.labels_, windowed.labels_)
+
+
+def test_one_window_on_simulated_stopgo_is_the_global_optimum(stopgo):
+    sensors, detections, _ = stopgo
+    flow = FlowTracker().fit(detections, sensors)
+    windowed = WindowedFlowTracker(window_s=1e4).fit(detections, sensors)
+    assert np.array_equal(flow.labels_, windowed.labels_)
+
+
+def test_stitching_invariants_on_a_clean_scene():
+    # No faults: every vehicle must come out as exactly one track across ~10 boundaries.
+    sensors, detections, truth = make_scene(
+        2, n_vehicles=30, p_miss=0.0, n_false=0, p_side_error=0.0, lane_change_fraction=0.0
+    )
+    tracker = WindowedFlowTracker(**SMALL).fit(detections, sensors)
+    labels = tracker.labels_
+    assert len(tracker.windows_) >= 5 and tracker.windows_["carried"].iloc[1:].gt(0).all()
+    assert (labels >= 0).all()  # nothing lost at a boundary
+    pairs = np.unique(np.stack([labels, truth]), axis=1)
+    assert pairs.shape[1] == np.unique(truth).size == np.unique(labels).size
+    assert _chain_ok(Layout.from_frame(sensors), detections, labels)
+
+
+@pytest.mark.parametrize("seed", [1, 5])
+def test_stitching_invariants_with_faults(seed):
+    sensors, detections, _ = make_scene(seed, n_vehicles=40, n_false=12)
+    tracker = WindowedFlowTracker(**SMALL).fit(detections, sensors)
+    labels, layout = tracker.labels_, Layout.from_frame(sensors)
+    assert labels.shape == (len(detections),)
+    assert _chain_ok(layout, detections, labels)  # a track never holds a sensor twice
+    # Identities are carried: the windowed result is the global one up to a few links.
+    flow = FlowTracker().fit(detections, sensors)
+    t = detections["t_on"].to_numpy()
+    assert assignment_changes(labels, flow.labels_, t) < 0.02
+    # The contract's tables come out with one row per detection and consistent tracks.
+    result = tracker.result_
+    assert len(result.assignments) == len(detections)
+    assert result.tracks["n_detections"].sum() == (labels >= 0).sum()
+
+
+def test_identity_is_carried_while_slow_vehicles_wait_between_sensors():
+    # At 0.8 m/s a vehicle takes 19 s from one cross-section to the next: several 6 s windows
+    # pass with nothing to decide for it, and it must come out whole. Cars only (seed 1), so
+    # that the occupancy speed is the vehicle's: a window prices the exit at its end with it.
+    sensors, detections, truth = make_scene(
+        1,
+        n_vehicles=4,
+        headway_s=40.0,
+        speed_mps=0.8,
+        speed_spread=0.02,
+        p_miss=0.0,
+        n_false=0,
+        p_side_error=0.0,
+        lane_change_fraction=0.0,
+    )
+    tracker = WindowedFlowTracker(**SMALL).fit(detections, sensors)
+    assert len(tracker.windows_) > 20
+    pairs = np.unique(np.stack([tracker.labels_, truth]), axis=1)
+    assert pairs.shape[1] == np.unique(truth).size == np.unique(tracker.labels_).size
+    flow = FlowTracker().fit(detections, sensors)
+    assert assignment_changes(tracker.labels_, flow.labels_, detections["t_on"].to_numpy()) == 0
+
+
+def test_empty_windows_and_empty_input(scene):
+    sensors, _, detections, _ = scene
+    late = detections.copy()
+    late[["t_on", "t_off"]] += 500.0  # a gap of several windows with no detection
+    both = pd.concat([detections, late], ignore_index=True)
+    both["det_id"] = [f"d{i}" for i in range(len(both))]
+    tracker = WindowedFlowTracker(window_s=20.0, overlap_s=5.0).fit(both, sensors)
+    assert (tracker.windows_["free"] == 0).sum() >= 10
+    glob = FlowTracker().fit(both, sensors).labels_
+    assert assignment_changes(tracker.labels_, glob, both["t_on"].to_numpy()) < 0.02
+
+    empty = WindowedFlowTracker().fit(detections.iloc[:0], sensors)
+    assert empty.labels_.size == 0 and empty.n_tracks_ == 0
+    assert len(empty.result_.assignments) == 0
+
+
+def test_deterministic(scene):
+    sensors, _, detections, _ = scene
+    runs = [WindowedFlowTracker(**SMALL).fit(detections, sensors).labels_ for _ in range(2)]
+    assert np.array_equal(*runs)
+
+
+def test_grid_shift_changes_few_assignments_on_stopgo(stopgo):
+    sensors, detections, _ = stopgo
+    t = detections["t_on"].to_numpy()
+    base = WindowedFlowTracker().fit(detections, sensors)
+    shifted = WindowedFlowTracker(origin_s=float(t.min()) + 30.0).fit(detections, sensors)
+    assert len(base.windows_) >= 6
+    assert assignment_changes(base.labels_, shifted.labels_, t) < 0.005
+    # And both stay close to the single global optimum.
+    glob = FlowTracker().fit(detections, sensors).labels_
+    assert assignment_changes(base.labels_, glob, t) < 0.005
+
+
+def test_assignment_changes_counts_where_tracks_differ():
+    t = np.arange(6.0)
+    a = np.array([0, 0, 0, 1, 1, 1])
+    assert assignment_changes(a, a + 7, t) == 0.0  # numbering does not matter
+    cut = np.array([0, 2, 2, 1, 1, 1])  # a track cut in two: one change, where it is cut
+    assert assignment_changes(a, cut, t) == pytest.approx(1 / 6)
+    mixed = np.array([0, 0, 1, 1, 0, 1])  # {0, 1, 4} and {2, 3, 5}: 2, 3, 4, 5 change
+    assert assignment_changes(a, mixed, t) == pytest.approx(4 / 6)
+    false = np.array([0, 0, 0, 1, 1, -1])
+    assert assignment_changes(a, false, t) == pytest.approx(1 / 6)
+    assert assignment_changes(a[:0], a[:0], t[:0]) == 0.0
+
+
+def test_model_and_options_are_used(scene):
+    sensors, _, detections, _ = scene
+    strict = WindowedFlowTracker(model=LinkModel(p_break=1e-9), max_skip=1, **SMALL)
+    labels = strict.fit(detections, sensors).labels_
+    assert labels.shape == (len(detections),)
+    with pytest.raises(ValueError):
+        WindowedFlowTracker(n_jobs=3).fit(detections, sensors)
