@@ -385,19 +385,31 @@ NEW = {
 def test_writer_failing_midway_keeps_the_earlier_files(earlier, monkeypatch):
     before = _snapshot(earlier)
     calls = {"n": 0}
-    original = pd.DataFrame.to_csv
+    original = io._write_csv
 
-    def failing(self, *args, **kwargs):
+    def failing(frame, path):
         calls["n"] += 1
         if calls["n"] == 2:
-            original(self.iloc[:0], *args, **kwargs)  # half a table, then the crash
+            original(frame.iloc[:0], path)  # half a table, then the crash
             raise OSError("disk full")
-        return original(self, *args, **kwargs)
+        return original(frame, path)
 
-    monkeypatch.setattr(pd.DataFrame, "to_csv", failing)
+    monkeypatch.setattr(io, "_write_csv", failing)
     with pytest.raises(OSError, match="disk full"):
         io.write_tables({earlier / k: v for k, v in NEW.items()})
     assert _snapshot(earlier) == before  # no temporary file, nothing replaced, no c.csv
+
+
+def test_csv_is_plain_where_it_can_be_and_quoted_where_it_must(tmp_path):
+    frame = pd.DataFrame({"id": ["a", "", "b"], "x": [1.5, np.nan, 2.0], "n": [1, 2, 3]})
+    io.write_table(frame, tmp_path / "plain.csv")
+    text = (tmp_path / "plain.csv").read_text()
+    assert text.splitlines()[:2] == ["id,x,n", "a,1.5,1"]
+    tricky = frame.assign(id=["a,b", 'say "hi"', "c\nd"])
+    io.write_table(tricky, tmp_path / "tricky.csv")
+    back = pd.read_csv(tmp_path / "tricky.csv", keep_default_na=False, na_values=[""])
+    assert back["id"].tolist() == tricky["id"].tolist()
+    assert np.allclose(back["x"], frame["x"], equal_nan=True)
 
 
 def test_parquet_writer_failing_keeps_the_earlier_files(earlier, monkeypatch):

@@ -58,22 +58,29 @@ def smooth_tracks(features: pd.DataFrame, number: np.ndarray, q: float = SMOOTHI
     """
     n = len(features)
     position, speed = np.full(n, np.nan), np.full(n, np.nan)
-    rows = np.flatnonzero(number >= 0)
-    if rows.size == 0:
+    tracked = np.flatnonzero(number >= 0)
+    if tracked.size == 0:
         return position, speed
-    t = features["t_on"].to_numpy()[rows]
-    z = features["x_m"].to_numpy()[rows] - DETECTION_LEAD_M
-    padded = kalman.pad_tracks(number[rows], t, z)
-    # Start each track at its first detection with its own occupancy-speed reading.
-    first = np.zeros(padded.track.size, dtype=np.intp)
-    first[padded.row[padded.col == 0]] = np.flatnonzero(padded.col == 0)
-    v0 = features["occupancy_speed_mps"].to_numpy()[rows][first]
-    x0, P0 = kalman.initial_state("cv", padded.z[:, 0], v0, 4.0, (0.5 * v0) ** 2 + 1.0)
-    r = kalman.measurement_variance(v0)[:, None]
-    filtered = kalman.filter_batch(padded.t, padded.z, x0, P0, q, r)
-    xs, _ = kalman.rts_smooth(padded.t, filtered.x, filtered.P, q)
-    position[rows] = xs[padded.row, padded.col, 0]
-    speed[rows] = xs[padded.row, padded.col, 1]
+    # Tracks of about the same length are padded together: one rectangle for all would
+    # cost (tracks × the longest track) filter steps instead of about the detections.
+    length = np.bincount(number[tracked])
+    bucket = np.ceil(np.log2(length[number[tracked]])).astype(np.int64)
+    t_all = features["t_on"].to_numpy()
+    z_all = features["x_m"].to_numpy() - DETECTION_LEAD_M
+    v_all = features["occupancy_speed_mps"].to_numpy()
+    for b in np.unique(bucket):
+        rows = tracked[bucket == b]
+        padded = kalman.pad_tracks(number[rows], t_all[rows], z_all[rows])
+        # Start each track at its first detection with its own occupancy-speed reading.
+        first = np.zeros(padded.track.size, dtype=np.intp)
+        first[padded.row[padded.col == 0]] = np.flatnonzero(padded.col == 0)
+        v0 = v_all[rows][first]
+        x0, P0 = kalman.initial_state("cv", padded.z[:, 0], v0, 4.0, (0.5 * v0) ** 2 + 1.0)
+        r = kalman.measurement_variance(v0)[:, None]
+        filtered = kalman.filter_batch(padded.t, padded.z, x0, P0, q, r)
+        xs, _ = kalman.rts_smooth(padded.t, filtered.x, filtered.P, q)
+        position[rows] = xs[padded.row, padded.col, 0]
+        speed[rows] = xs[padded.row, padded.col, 1]
     return position, speed
 
 
@@ -96,12 +103,16 @@ def track_lanes(features: pd.DataFrame, number: np.ndarray, n_lanes: int) -> np.
     order = np.lexsort((f["t_on"].to_numpy(), number[rows]))
     group = number[rows][order]
     apparent = f["lane"].to_numpy()[order]
+    # A centred rolling sum within each track, as differences of one running sum.
+    pos = np.arange(rows.size)
+    first = np.searchsorted(group, group, side="left")
+    last = np.searchsorted(group, group, side="right") - 1
+    lo = np.maximum(pos - LANE_WINDOW // 2, first)
+    hi = np.minimum(pos + LANE_WINDOW // 2, last)
     votes = np.empty((rows.size, n_lanes))
     for k in range(n_lanes):
-        vote = pd.Series(np.where(apparent == k, weight[order], 0.0))
-        votes[:, k] = (
-            vote.groupby(group).rolling(LANE_WINDOW, center=True, min_periods=1).sum().to_numpy()
-        )
+        running = np.r_[0.0, np.cumsum(np.where(apparent == k, weight[order], 0.0))]
+        votes[:, k] = running[hi + 1] - running[lo]
     # Ties (no vote at all) keep the detection's own apparent lane.
     best = np.where(votes.max(axis=1) > 0, votes.argmax(axis=1), apparent)
     lane[rows[order]] = best
@@ -169,7 +180,11 @@ def build_result(
         n_detections=("t", "size"),
         speed=("speed_mps", "mean"),
     )
-    tracks["lane_changes"] = grouped["lane"].agg(lambda s: int((s.diff().fillna(0) != 0).sum()))
+    same_track = traj["number"].to_numpy()[1:] == traj["number"].to_numpy()[:-1]
+    changed = same_track & (traj["lane"].to_numpy()[1:] != traj["lane"].to_numpy()[:-1])
+    tracks["lane_changes"] = np.bincount(
+        traj["number"].to_numpy()[1:][changed], minlength=len(tracks)
+    ).astype(np.int32)
     duration = tracks["t_end"] - tracks["t_start"]
     travelled = tracks["x_end_m"] - tracks["x_start_m"]
     tracks["mean_speed_mps"] = np.where(
