@@ -199,3 +199,23 @@ def test_model_and_options_are_used(scene):
     assert labels.shape == (len(detections),)
     with pytest.raises(ValueError):
         WindowedFlowTracker(n_jobs=3).fit(detections, sensors)
+
+
+@pytest.mark.parametrize("window_s", [6.0, 4.0])
+def test_two_processes_give_the_sequential_result(window_s):
+    sensors, detections, _ = make_scene(3, n_vehicles=60, n_false=15)
+    kw = {"window_s": window_s, "overlap_s": 2.0}
+    one = WindowedFlowTracker(**kw).fit(detections, sensors)
+    two = WindowedFlowTracker(n_jobs=2, **kw).fit(detections, sensors)
+    assert len(one.windows_) >= 8
+    assert np.array_equal(one.labels_, two.labels_)
+    assert one.windows_["window"].tolist() == two.windows_["window"].tolist()
+    assert two.windows_["process"].sum() > 0  # the worker's decisions were taken over
+
+
+def test_two_processes_on_stopgo(stopgo):
+    sensors, detections, _ = stopgo
+    one = WindowedFlowTracker(window_s=30.0, overlap_s=10.0).fit(detections, sensors)
+    two = WindowedFlowTracker(window_s=30.0, overlap_s=10.0, n_jobs=2).fit(detections, sensors)
+    # Whether or not the repair met the worker within these 5 minutes, the result is the same.
+    assert np.array_equal(one.labels_, two.labels_)

@@ -113,7 +113,12 @@ def check_flow(network, flow: np.ndarray) -> None:
 
 def _objective(network, flow: np.ndarray) -> tuple[float, int]:
     used = np.flatnonzero(flow)
-    cost_int = sum(int(c) * int(f) for c, f in zip(network.cost_int[used], flow[used], strict=True))
+    cost, units = network.cost_int[used].astype(np.int64), flow[used].astype(np.int64)
+    bound = int(np.abs(cost).max(initial=0)) * int(np.abs(units).max(initial=0)) * used.size
+    if bound < 2**62:
+        cost_int = int(np.dot(cost, units))  # cannot overflow
+    else:
+        cost_int = sum(int(c) * int(f) for c, f in zip(cost, units, strict=True))
     return float(np.dot(flow[used], network.cost[used])), cost_int
 
 

@@ -55,7 +55,9 @@ identities mapped. The result is identical to the sequential run's (tested).
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,7 +68,7 @@ from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features, local_speed
 from flowtrack.graph import DetectionPrior, build_graph, sensor_pairs, track_labels
 from flowtrack.layout import Layout
-from flowtrack.solvers import solve_flow
+from flowtrack.solvers import installed_solvers, solve_flow
 
 WINDOW_S = 60.0
 """Default window length, s."""
@@ -170,10 +172,11 @@ class _Problem:
     solver: str | None
     max_skip: int
     speed: np.ndarray  # local speed of every detection, m/s
+    t: np.ndarray  # t_on of every detection, s
     t_sorted: np.ndarray  # t_on in time order
     by_time: np.ndarray  # detection indices in time order
     rank: np.ndarray  # (x, line) rank of each detection's sensor
-    reach_s: float  # largest feasible gap between two linked detections, s
+    reach_s: np.ndarray  # per detection: the longest feasible link out of its sensor, s
     span: tuple[float, float]  # first and last t_on
     grid: pd.DataFrame
 
@@ -184,18 +187,17 @@ class _State:
 
     labels: np.ndarray  # global track id per detection, −1 false or undecided
     committed: np.ndarray  # bool per detection
+    when: np.ndarray  # window that committed each detection, −1 not yet
     heads: np.ndarray  # detection indices of the heads, sorted
     first_open: int  # position in time order before which everything is committed
     next_id: int
 
-    def copy(self) -> _State:
-        return _State(
-            self.labels.copy(),
-            self.committed.copy(),
-            self.heads.copy(),
-            self.first_open,
-            self.next_id,
-        )
+    def open_state(self, p: _Problem, commit: float) -> tuple[np.ndarray, np.ndarray, int]:
+        """What the next windows see of the past: the heads, the detections up to ``commit``
+        left open (behind a later detection of their own track), and the next track id."""
+        stop = int(np.searchsorted(p.t_sorted, commit, side="right"))
+        rows = p.by_time[self.first_open : stop]
+        return self.heads.copy(), np.sort(rows[~self.committed[rows]]), self.next_id
 
 
 def _problem(detections, layout, model, solver, max_skip, window_s, overlap_s, origin_s):
@@ -203,9 +205,12 @@ def _problem(detections, layout, model, solver, max_skip, window_s, overlap_s, o
     features = features.reset_index(drop=True)
     t = features["t_on"].to_numpy(dtype=float)
     by_time = np.argsort(t, kind="stable")
+    sensor = features["sensor"].to_numpy()
     pairs = sensor_pairs(layout, max_skip)
-    dx = layout.x_m[pairs["b"].to_numpy()] - layout.x_m[pairs["a"].to_numpy()]
-    reach = float(np.max(costs.travel_time_bounds(model, dx)[1], initial=0.0))
+    a = pairs["a"].to_numpy()
+    dx = layout.x_m[pairs["b"].to_numpy()] - layout.x_m[a]
+    reach = np.full(layout.n_sensors, -np.inf)
+    np.maximum.at(reach, a, costs.travel_time_bounds(model, dx)[1])
     order = np.lexsort((layout.line, layout.x_m))
     sensor_rank = np.empty(layout.n_sensors, dtype=np.int64)
     sensor_rank[order] = np.arange(layout.n_sensors)
@@ -217,21 +222,34 @@ def _problem(detections, layout, model, solver, max_skip, window_s, overlap_s, o
         solver=solver,
         max_skip=max_skip,
         speed=local_speed(features, v_min_mps=model.v_min_mps, v_max_mps=model.v_max_mps),
+        t=t,
         t_sorted=t[by_time],
         by_time=by_time,
-        rank=sensor_rank[features["sensor"].to_numpy()],
-        reach_s=reach,
+        rank=sensor_rank[sensor],
+        reach_s=reach[sensor],
         span=span,
         grid=window_grid(*span, window_s, overlap_s, origin_s),
     )
 
 
-def _empty_state(n: int) -> _State:
+def _initial_state(p: _Problem, k: int) -> _State:
+    """The state window ``k`` would start from if the data began at its free part.
+
+    Everything before the previous window's commit time counts as decided (and is
+    undecided in ``labels``): that is how a run that starts mid-way begins.
+    """
+    n = len(p.features)
+    committed = np.zeros(n, dtype=bool)
+    first_open = 0
+    if k > 0:
+        first_open = int(np.searchsorted(p.t_sorted, p.grid["commit"].iloc[k - 1], side="right"))
+        committed[p.by_time[:first_open]] = True
     return _State(
         labels=np.full(n, -1, dtype=np.int64),
-        committed=np.zeros(n, dtype=bool),
+        committed=committed,
+        when=np.full(n, -1, dtype=np.int32),
         heads=np.zeros(0, dtype=np.int64),
-        first_open=0,
+        first_open=first_open,
         next_id=0,
     )
 
@@ -244,15 +262,22 @@ def _solve_window(p: _Problem, state: _State, k: int) -> dict:
     start_clock = time.perf_counter()
     w = p.grid.iloc[k]
     last = k == len(p.grid) - 1
-    hi = int(np.searchsorted(p.t_sorted, w["end"], side="right")) if not last else p.t_sorted.size
+    hi = int(np.searchsorted(p.t_sorted, w["end"], side="right")) if not last else p.t.size
     span_rows = p.by_time[state.first_open : hi]
     open_ = ~state.committed[span_rows]
     free = np.sort(span_rows[open_])
     state.first_open += int(np.argmax(open_)) if free.size else span_rows.size
-    record = {"window": k, "start": w["start"], "end": w["end"], "commit": w["commit"]}
-    t = p.features["t_on"].to_numpy()
+    record = {
+        "window": k,
+        "start": w["start"],
+        "end": w["end"],
+        "commit": w["commit"],
+        "process": 0,
+    }
     if free.size:
-        state.heads = state.heads[t[state.heads] >= t[free].min() - p.reach_s]
+        # A head that can no longer reach any open detection is closed for good.
+        heads = state.heads
+        state.heads = heads[p.t[heads] + p.reach_s[heads] >= p.t[free].min()]
     record.update(free=int(free.size), carried=int(state.heads.size))
     if free.size == 0:
         return {**record, "edges": 0, "tracks": 0, "build_s": 0.0, "solve_s": 0.0}
@@ -279,7 +304,7 @@ def _solve_window(p: _Problem, state: _State, k: int) -> dict:
     solution = solve_flow(graph, p.solver)
     solved = time.perf_counter()
     local = track_labels(graph, solution.flow).astype(np.int64)
-    _commit(p, state, rows, local, carried, float(w["commit"]))
+    _commit(p, state, rows, local, carried, float(w["commit"]), k)
     return {
         **record,
         "edges": graph.n_edges,
@@ -289,7 +314,7 @@ def _solve_window(p: _Problem, state: _State, k: int) -> dict:
     }
 
 
-def _commit(p: _Problem, state: _State, rows, local, carried, commit: float) -> None:
+def _commit(p: _Problem, state: _State, rows, local, carried, commit: float, k: int) -> None:
     """Give the window's tracks their identities and fix what lies before ``commit``."""
     n_local = int(local.max(initial=-1)) + 1
     identity = np.full(n_local, -1, dtype=np.int64)
@@ -298,7 +323,7 @@ def _commit(p: _Problem, state: _State, rows, local, carried, commit: float) -> 
     identity[new] = state.next_id + np.arange(new.size)
     state.next_id += int(new.size)
 
-    t = p.features["t_on"].to_numpy()[rows]
+    t = p.t[rows]
     tracked = np.flatnonzero(local >= 0)
     # Each track's chain in (x, line) order; it is committed up to its first late detection.
     chain = tracked[np.lexsort((p.rank[rows[tracked]], local[tracked]))]
@@ -309,11 +334,101 @@ def _commit(p: _Problem, state: _State, rows, local, carried, commit: float) -> 
     done = chain[late == late_before_group]
     false = np.flatnonzero((local < 0) & (t <= commit))
     state.labels[rows[done]] = identity[local[done]]
-    state.committed[rows[done]] = True
-    state.committed[rows[false]] = True
+    decided = np.concatenate([rows[done], rows[false]])
+    decided = decided[~state.committed[decided]]  # the heads were decided before
+    state.committed[decided] = True
+    state.when[decided] = k
     # The head of a track is its last committed detection in chain order.
     is_last = np.r_[local[done][1:] != local[done][:-1], True][: done.size]
     state.heads = np.sort(rows[done[is_last]])
+
+
+def _run_windows(p: _Problem, state: _State, ks, progress=None, snapshots=None) -> list[dict]:
+    """Solve the windows ``ks`` in order from ``state``; optionally record each open state."""
+    records = []
+    for k in ks:
+        records.append(_solve_window(p, state, k))
+        if snapshots is not None:
+            snapshots.append(state.open_state(p, float(p.grid["commit"].iloc[k])))
+        if progress is not None:
+            progress(k + 1, len(p.grid))
+    return records
+
+
+_SHARED: dict = {}
+"""The problem, inherited by a forked worker instead of being pickled to it."""
+
+
+def _speculate(first: int):
+    """Worker: the windows from ``first`` on, starting with nothing carried."""
+    p = _SHARED["problem"]
+    state = _initial_state(p, first)
+    snapshots: list = []
+    records = _run_windows(p, state, range(first, len(p.grid)), snapshots=snapshots)
+    for record in records:
+        record["process"] = 1
+    return state.labels, state.when, state.next_id, snapshots, records
+
+
+def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict]]:
+    """Decide every window of the grid; returns the final state and the window records.
+
+    With two jobs a forked worker solves the second half of the grid speculatively while
+    this process solves the first; the second half is then repaired in order until its open
+    state meets the worker's (see the module docstring).
+    """
+    if n_jobs not in (1, 2):
+        raise ValueError(f"n_jobs must be 1 or 2, got {n_jobs}")
+    total = len(p.grid)
+    state = _initial_state(p, 0)
+    if n_jobs == 1 or total < 4 or "fork" not in mp.get_all_start_methods():
+        return state, _run_windows(p, state, range(total), progress)
+    # The repair runs while the worker still finishes: give this process a little more.
+    half = min(total // 2 + 2, total - 1)
+    _SHARED["problem"] = p
+    try:
+        with ProcessPoolExecutor(1, mp_context=mp.get_context("fork")) as pool:
+            future = pool.submit(_speculate, half)
+            records = _run_windows(p, state, range(half), progress)
+            labels, when, next_id, snapshots, spec = future.result()
+    finally:
+        _SHARED.clear()
+    for k in range(half, total):
+        records.append(_solve_window(p, state, k))
+        if progress is not None:
+            progress(k + 1, total)
+        heads, left, _ = state.open_state(p, float(p.grid["commit"].iloc[k]))
+        theirs_heads, theirs_left, theirs_next = snapshots[k - half]
+        if np.array_equal(heads, theirs_heads) and np.array_equal(left, theirs_left):
+            # From here on the worker saw what this process would see: take its decisions.
+            _splice(state, heads, labels, when, k, theirs_next, next_id)
+            records.extend(spec[k + 1 - half :])
+            break
+    if progress is not None:
+        progress(total, total)
+    return state, records
+
+
+def _splice(state: _State, heads, labels, when, k: int, their_next: int, their_end: int) -> None:
+    """Take over what the worker committed after window ``k``.
+
+    A worker track through a head takes the head's identity. The worker numbered the tracks
+    it started after ``k`` from ``their_next`` in the order this process would have (same
+    windows, same decisions), so they are shifted to start at this process's next id.
+    """
+    later = np.flatnonzero(when > k)
+    out = labels[later]
+    shift = state.next_id - their_next
+    out = np.where(out >= their_next, out + shift, out)
+    through = (out >= 0) & (out < their_next)
+    theirs = labels[heads]
+    order = np.argsort(theirs)
+    pos = np.searchsorted(theirs[order], out[through])
+    out[through] = state.labels[heads[order[pos]]]
+    state.labels[later] = out
+    state.committed[later] = True
+    state.when[later] = when[later]
+    state.next_id = their_end + shift
 
 
 # --------------------------------------------------------------------------- the estimator
@@ -354,7 +469,8 @@ class WindowedFlowTracker:
     windows_ : DataFrame
         One row per window: ``window``, ``start``, ``end``, ``commit`` (s), ``free``
         (detections not committed before it), ``carried`` (heads it received), ``edges``,
-        ``tracks``, ``build_s`` and ``solve_s`` (wall time, s).
+        ``tracks``, ``build_s`` and ``solve_s`` (wall time, s), ``process`` (0 this one, 1
+        the worker whose decisions were taken over when ``n_jobs = 2``).
     result_ : Result
         :func:`flowtrack.tracks.build_result` of the labels.
     timings_ : dict
@@ -406,7 +522,8 @@ class WindowedFlowTracker:
             detections,
             layout,
             self.model or LinkModel(),
-            self.solver,
+            # Resolved once: probing every backend costs milliseconds per window.
+            self.solver or next(iter(installed_solvers()), None),
             int(self.max_skip),
             self.window_s,
             self.overlap_s,
@@ -434,17 +551,3 @@ class WindowedFlowTracker:
     def fit_predict(self, detections: pd.DataFrame, layout: Layout | pd.DataFrame) -> np.ndarray:
         """:meth:`fit`, then return ``labels_``."""
         return self.fit(detections, layout).labels_
-
-
-def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict]]:
-    """Decide every window of the grid; returns the final state and the window records."""
-    if n_jobs not in (1, 2):
-        raise ValueError(f"n_jobs must be 1 or 2, got {n_jobs}")
-    state = _empty_state(len(p.features))
-    records = []
-    total = len(p.grid)
-    for k in range(total):
-        records.append(_solve_window(p, state, k))
-        if progress is not None:
-            progress(k + 1, total)
-    return state, records
