@@ -82,7 +82,14 @@ class LinkModel:
         Spread of such an outlier, seconds. Default 0.15 (outliers of 50–200 ms).
     speed_cv : float
         Relative spread of a vehicle's speed around the prior it is predicted from when no
-        track state is known (a local traffic speed). Default 0.15.
+        track state is known (a local traffic speed). Default 0.08.
+    speed_noise_mps : float
+        Absolute part of that spread, m/s: the speed varies around the prior by
+        ``√(speed_cv² v² + speed_noise²)``, so relatively much more in slow traffic (a queue
+        creeps, stops and starts). Default 1.5.
+    speed_change_mps : float
+        Typical change of a vehicle's speed between two consecutive detections, m/s; it
+        moves the occupancy (``∝ 1 / speed``) from one detection to the next. Default 1.5.
     sigma_log_occupancy : float
         Spread of log occupancy between two detections of one vehicle, beyond timing
         quantisation. Default 0.08.
@@ -97,6 +104,10 @@ class LinkModel:
         strength from one line to the other). Default 0.35.
     sigma_log_strength_any : float
         Spread of log strength among vehicles. Default 0.7.
+    p_signature_outlier : float
+        Share of detections whose occupancy or strength does not match their vehicle's at
+        all (a split event's part, two vehicles merged into one event, a stop on the
+        sensor): such a reading costs at most ``log p_signature_outlier``. Default 0.05.
     effective_length_m : float
         Typical magnetic length (m) = occupancy × speed. Default 6.5.
     flow_veh_per_h_lane : float
@@ -105,6 +116,18 @@ class LinkModel:
     p_break : float
         Probability that a track starts or ends away from the road's ends and the window's
         edges (a vehicle lost for longer than the skip limit). Default 1e-3.
+    p_split : float
+        Probability that a detection is followed at the same sensor by a second event of the
+        same vehicle (a long vehicle whose field dips between axles). Default 0.03 (5–15 %
+        of trucks, a GUESS).
+    split_gap_s : float
+        Mean gap between the parts of a split event, s. Default 0.1 (a GUESS).
+    far_strength_log_ratio : float
+        Mean log ratio of the strength a line not bounding the vehicle's lane reads to the
+        strength of the vehicle's own line at that cross-section. Default −1.1 (a field
+        falling off about as 1/r from 1.75 m to 5.25 m).
+    sigma_far_strength : float
+        Its spread. Default 0.5.
     v_min_mps, v_max_mps : float
         Feasible speeds, m/s (0.3–45): links implying other speeds are not considered.
     """
@@ -118,15 +141,22 @@ class LinkModel:
     sigma_time_s: float = 0.025
     p_time_outlier: float = 0.01
     sigma_time_outlier_s: float = 0.15
-    speed_cv: float = 0.15
+    speed_cv: float = 0.08
+    speed_noise_mps: float = 1.5
+    speed_change_mps: float = 1.5
     sigma_log_occupancy: float = 0.08
     sigma_log_occupancy_any: float = 0.45
     sigma_log_strength_same: float = 0.15
     sigma_log_strength_other: float = 0.35
     sigma_log_strength_any: float = 0.7
+    p_signature_outlier: float = 0.05
     effective_length_m: float = EFFECTIVE_LENGTH_M
     flow_veh_per_h_lane: float = 1500.0
     p_break: float = 1e-3
+    p_split: float = 0.03
+    split_gap_s: float = 0.1
+    far_strength_log_ratio: float = -1.1
+    sigma_far_strength: float = 0.5
     v_min_mps: float = 0.3
     v_max_mps: float = 45.0
 
@@ -144,18 +174,18 @@ class LinkModel:
 
 
 def travel_prediction(
-    model: LinkModel, dx_m: np.ndarray, speed_mps: np.ndarray, speed_cv: float | None = None
+    model: LinkModel, dx_m: np.ndarray, speed_mps: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Predicted travel time over ``dx_m`` at ``speed_mps`` and its variance (s, s²).
 
-    The relative speed spread ``speed_cv`` (default ``model.speed_cv``) becomes a travel-time
-    spread by the delta method, ``σ_t = cv · dx / v``. Speeds are floored at
-    ``model.v_min_mps``.
+    The speed's spread around the prior, relative ``speed_cv`` and absolute
+    ``speed_noise_mps``, becomes a travel-time spread by the delta method,
+    ``σ_t = (dx / v) · √(cv² + (noise / v)²)``. Speeds are floored at ``model.v_min_mps``.
     """
-    cv = model.speed_cv if speed_cv is None else speed_cv
     v = np.maximum(np.asarray(speed_mps, dtype=float), model.v_min_mps)
     mean = np.asarray(dx_m, dtype=float) / v
-    return mean, (cv * mean) ** 2
+    rel_var = model.speed_cv**2 + (model.speed_noise_mps / v) ** 2
+    return mean, mean**2 * rel_var
 
 
 def travel_time_bounds(model: LinkModel, dx_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -211,9 +241,17 @@ def time_window(model: LinkModel, var_s2: np.ndarray, min_loglik: np.ndarray) ->
     return half
 
 
-def _gaussian_ratio(x, mean, var_near, var_any) -> np.ndarray:
+def _gaussian_ratio(x, mean, var_near, var_any, outlier: float = 0.0) -> np.ndarray:
+    """log[((1 − ε) N(x; mean, var_near) + ε N(x; mean, var_any)) / N(x; mean, var_any)].
+
+    The share ``ε = outlier`` of a broad component bounds how much one clashing reading
+    can cost, ``log ε`` at worst.
+    """
     d2 = (x - mean) ** 2
-    return 0.5 * (np.log(var_any / var_near) - d2 / var_near + d2 / var_any)
+    near = 0.5 * (np.log(var_any / var_near) - d2 / var_near + d2 / var_any)
+    if outlier <= 0.0:
+        return near
+    return np.logaddexp(np.log1p(-outlier) + near, np.log(outlier))
 
 
 def occupancy_loglik(
@@ -221,17 +259,29 @@ def occupancy_loglik(
     occupancy_s: np.ndarray,
     predicted_log_occupancy: np.ndarray,
     predicted_var: np.ndarray | float = 0.0,
+    speed_mps: np.ndarray | float | None = None,
 ) -> np.ndarray:
     """Signature term of the occupancy duration (log ratio, same vehicle vs any vehicle).
 
-    The variance adds the model's intrinsic spread, the prediction's own variance and the
-    quantisation of the target's two time stamps, ``2 σ_t² / occupancy²`` in log units.
+    The variance adds the model's intrinsic spread, the prediction's own variance, the
+    quantisation of the target's two time stamps, ``2 σ_t² / occupancy²`` in log units, and,
+    when the vehicle's ``speed_mps`` is given, the change of speed since the prediction's
+    reading, ``(speed_change_mps / v)²`` (occupancy is length over speed).
     """
     occ = np.asarray(occupancy_s, dtype=float)
     quant = 2.0 * model.sigma_time_s**2 / occ**2
     var = model.sigma_log_occupancy**2 + predicted_var + quant
+    if speed_mps is not None:
+        v = np.maximum(np.asarray(speed_mps, dtype=float), model.v_min_mps)
+        var = var + (model.speed_change_mps / v) ** 2
     var_any = model.sigma_log_occupancy_any**2 + quant
-    return _gaussian_ratio(np.log(occ), predicted_log_occupancy, var, np.maximum(var_any, var))
+    return _gaussian_ratio(
+        np.log(occ),
+        predicted_log_occupancy,
+        var,
+        np.maximum(var_any, var),
+        model.p_signature_outlier,
+    )
 
 
 def strength_loglik(
@@ -249,7 +299,13 @@ def strength_loglik(
     spread = np.where(same_line, model.sigma_log_strength_same, model.sigma_log_strength_other)
     var = spread**2 + predicted_var
     var_any = np.maximum(model.sigma_log_strength_any**2, var)
-    return _gaussian_ratio(np.asarray(log_strength, float), predicted_log_strength, var, var_any)
+    return _gaussian_ratio(
+        np.asarray(log_strength, float),
+        predicted_log_strength,
+        var,
+        var_any,
+        model.p_signature_outlier,
+    )
 
 
 def lane_change_probability(model: LinkModel, dx_m: np.ndarray) -> np.ndarray:
@@ -361,6 +417,7 @@ def link_loglik(
     same_line,
     occupancy_var=0.0,
     strength_var=0.0,
+    speed_mps=None,
 ) -> pd.DataFrame:
     """Full link score, term by term, for ``n`` candidate links (all arguments length ``n``).
 
@@ -370,7 +427,7 @@ def link_loglik(
     """
     time = time_loglik(model, dt_s, mean_s, var_s2)
     lane, target_lane = lane_loglik(model, source_lane_prob, line, side, dx_m)
-    occ = occupancy_loglik(model, occupancy_s, predicted_log_occupancy, occupancy_var)
+    occ = occupancy_loglik(model, occupancy_s, predicted_log_occupancy, occupancy_var, speed_mps)
     strength = strength_loglik(model, log_strength, predicted_log_strength, same_line, strength_var)
     detect = detect_loglik(model, n_missed)
     total = time + lane + occ + strength + detect - model.log_false_density
@@ -385,6 +442,50 @@ def link_loglik(
             "target_lane": target_lane,
         }
     )
+
+
+def split_loglik(
+    model: LinkModel, gap_s: np.ndarray, d_log_strength: np.ndarray, same_side: np.ndarray
+) -> np.ndarray:
+    """Score (nats) of a detection as the second part of a split event of the vehicle that
+    made the previous detection at the same sensor, against it being false.
+
+    ``gap_s`` is its ``t_on`` minus the first part's ``t_off`` (exponential with mean
+    ``split_gap_s``, negative values taken as 0 within timing noise); the strength is the
+    same vehicle's on the same line; the side reading should agree.
+    """
+    gap = np.maximum(np.asarray(gap_s, dtype=float), 0.0)
+    rate = 1.0 / model.split_gap_s
+    timing = np.log(model.p_split) + np.log(rate) - rate * gap
+    strength = strength_loglik(model, d_log_strength, 0.0, True)
+    side = np.where(same_side, np.log1p(-model.p_side_error), np.log(model.p_side_error))
+    return timing + strength + side - np.log(0.5) - model.log_false_density
+
+
+def far_loglik(
+    model: LinkModel,
+    time: np.ndarray,
+    lane: np.ndarray,
+    line: np.ndarray,
+    side: np.ndarray,
+    d_log_strength: np.ndarray,
+) -> np.ndarray:
+    """Score (nats) of a detection on a line not bounding the vehicle's lane (a heavy
+    vehicle seen from the next lane), against it being false.
+
+    ``time`` is :func:`time_loglik` of its entry time against the vehicle's predicted
+    passage; the side reading must face the vehicle's ``lane`` (:func:`side_probability`,
+    which carries ``p_far_line``); ``d_log_strength`` is its log strength minus the
+    vehicle's on its own line, around ``far_strength_log_ratio``.
+    """
+    reading = side_probability(model, lane, line, side) / false_side_probability(model, side)
+    strength = _gaussian_ratio(
+        np.asarray(d_log_strength, dtype=float),
+        model.far_strength_log_ratio,
+        model.sigma_far_strength**2,
+        max(model.sigma_log_strength_any**2, model.sigma_far_strength**2),
+    )
+    return time + np.log(reading) + strength - model.log_false_density
 
 
 def entry_loglik(model: LinkModel, n_missed_before: np.ndarray, at_edge: np.ndarray) -> np.ndarray:

@@ -4,6 +4,11 @@
 is given (one window) and solves it to optimality with a :mod:`flowtrack.solvers` backend.
 It outputs a track label per detection; :mod:`flowtrack.tracks` turns labels into the
 contract's result tables.
+
+Iterative re-weighting: the first pass prices every link from its source detection alone;
+each further pass rebuilds the graph with a :class:`flowtrack.predictors.TrackPredictor` made
+from the previous pass's tracks (each link priced from its source's causal track state) and
+solves again, until the labels stop changing or ``n_passes`` is reached.
 """
 
 from __future__ import annotations
@@ -13,11 +18,25 @@ import time
 import numpy as np
 import pandas as pd
 
+from flowtrack import satellites
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features
-from flowtrack.graph import build_graph, track_labels
+from flowtrack.graph import build_graph, track_labels, track_scores
 from flowtrack.layout import Layout
+from flowtrack.predictors import TrackPredictor
 from flowtrack.solvers import solve_flow
+
+
+def _changed(old: np.ndarray | None, new: np.ndarray) -> int:
+    """Detections whose track differs, comparing tracks by their members, not their numbers."""
+    if old is None:
+        return int(new.size)
+
+    def first_member(labels):
+        index = pd.Series(np.arange(labels.size)).groupby(labels).transform("min").to_numpy()
+        return np.where(labels >= 0, index, -1)
+
+    return int(np.sum(first_member(old) != first_member(new)))
 
 
 class FlowTracker:
@@ -34,6 +53,9 @@ class FlowTracker:
         Most sensors of a lane's sequence a link may skip (missed detections). Default 3.
     window : (float, float), optional
         Time window ``(start, end)``, s; default the data's first and last ``t_on``.
+    n_passes : int
+        Solves at most, the first from bare detections, the others re-costed from the
+        previous pass's tracks. Default 3; 1 turns re-weighting off.
 
     Attributes
     ----------
@@ -49,7 +71,15 @@ class FlowTracker:
     graph_ : FlowGraph
     solution_ : FlowSolution
     build_time_s_, solve_time_s_ : float
-        Wall time to build the graph (features included) and to solve it, s.
+        Wall time to build the graphs (features included) and to solve them, s, all passes.
+    chain_labels_ : int32 array
+        The flow's own labels, before satellites were attached.
+    satellite_ : bool array (n_detections,)
+        Detections attached to a track as a split part or a far-line reading
+        (:mod:`flowtrack.satellites`); they are not part of the track's chain.
+    passes_ : DataFrame
+        One row per pass: ``objective`` (nats), ``n_tracks``, ``changed`` (detections whose
+        track changed against the previous pass), ``build_s``, ``solve_s``.
     """
 
     def __init__(
@@ -58,11 +88,13 @@ class FlowTracker:
         solver: str | None = None,
         max_skip: int = 3,
         window: tuple[float, float] | None = None,
+        n_passes: int = 3,
     ):
         self.model = model
         self.solver = solver
         self.max_skip = max_skip
         self.window = window
+        self.n_passes = n_passes
 
     def fit(self, detections: pd.DataFrame, layout: Layout | pd.DataFrame) -> FlowTracker:
         """Track the detections.
@@ -83,22 +115,60 @@ class FlowTracker:
         model = self.model or LinkModel()
         start = time.perf_counter()
         self.features_ = detection_features(detections, layout, model.effective_length_m)
-        self.graph_ = build_graph(
-            detections,
-            layout,
-            model,
-            max_skip=self.max_skip,
-            window=self.window,
-            features=self.features_,
-        )
-        self.build_time_s_ = time.perf_counter() - start
-        start = time.perf_counter()
-        self.solution_ = solve_flow(self.graph_, self.solver)
-        self.solve_time_s_ = time.perf_counter() - start
-        self.labels_ = track_labels(self.graph_, self.solution_.flow)
-        self.n_tracks_ = int(self.labels_.max(initial=-1)) + 1
+        features_s = time.perf_counter() - start
+        predictor, chain, rows = None, None, []
+        for _ in range(max(int(self.n_passes), 1)):
+            start = time.perf_counter()
+            graph = build_graph(
+                detections,
+                layout,
+                model,
+                max_skip=self.max_skip,
+                window=self.window,
+                predictor=predictor,
+                features=self.features_,
+            )
+            built = time.perf_counter()
+            solution = solve_flow(graph, self.solver)
+            solved = time.perf_counter()
+            new = track_labels(graph, solution.flow)
+            changed = _changed(chain, new)
+            rows.append(
+                {
+                    "objective": solution.objective,
+                    "n_tracks": int(new.max(initial=-1)) + 1,
+                    "changed": changed,
+                    "build_s": built - start,
+                    "solve_s": solved - built,
+                }
+            )
+            chain, self.graph_, self.solution_ = new, graph, solution
+            predictor = TrackPredictor(self.features_, layout, model, chain)
+            labels = self._absorb(model, layout, predictor, graph, solution, chain)
+            if changed == 0:
+                break
+        self.passes_ = pd.DataFrame(rows)
+        self.build_time_s_ = features_s + float(self.passes_["build_s"].sum())
+        self.solve_time_s_ = float(self.passes_["solve_s"].sum())
+        self.labels_ = labels
+        self.chain_labels_ = chain
+        self.n_tracks_ = int(np.unique(self.labels_[self.labels_ >= 0]).size)
         self.objective_ = self.solution_.objective
         return self
+
+    def _absorb(self, model, layout, predictor, graph, solution, chain):
+        """Attach split and far-line satellites to the chains (:mod:`flowtrack.satellites`)."""
+        lane = np.argmax(predictor.lane_prob(np.arange(len(chain))), axis=1)
+        candidates = pd.concat(
+            [
+                satellites.split_candidates(model, self.features_),
+                satellites.far_candidates(model, self.features_, layout, predictor.speed_mps, lane),
+            ],
+            ignore_index=True,
+        )
+        scores = track_scores(graph, solution.flow, chain)
+        labels, self.satellite_ = satellites.absorb(chain, candidates, scores)
+        return labels
 
     def fit_predict(self, detections: pd.DataFrame, layout: Layout | pd.DataFrame) -> np.ndarray:
         """:meth:`fit`, then return ``labels_``."""

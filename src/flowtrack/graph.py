@@ -131,8 +131,10 @@ class LinkPredictor(Protocol):
 
     def signature(
         self, source: np.ndarray, target: np.ndarray, same_line: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Predicted log occupancy, its variance, log strength and its variance at the target.
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Predicted log occupancy, its variance, log strength and its variance at the target,
+        and whether that strength comes from a reading on the target's own line (``same_line``
+        passed through when the prediction is the source's own reading).
 
         May use the target's detection (not its signature) but not its time: the candidate
         search has already used the travel prediction.
@@ -181,7 +183,8 @@ class DetectionPrior:
     def signature(self, source, target, same_line):
         """The source's log occupancy and log strength (the same at the target), variances."""
         zero = np.zeros(np.shape(source))
-        return self._log_occ[source], self._occ_var[source], self._log_strength[source], zero
+        log_occ, occ_var = self._log_occ[source], self._occ_var[source]
+        return log_occ, occ_var, self._log_strength[source], zero, np.asarray(same_line)
 
 
 def link_scores(
@@ -213,7 +216,9 @@ def link_scores(
     dx = x[target] - x[source]
     same_line = line[source] == line[target]
     mean, var = predictor.travel(source, dx)
-    log_occ, occ_var, log_strength, strength_var = predictor.signature(source, target, same_line)
+    log_occ, occ_var, log_strength, strength_var, same_line = predictor.signature(
+        source, target, same_line
+    )
     return costs.link_loglik(
         model,
         dt_s=t_on[target] - t_on[source],
@@ -231,6 +236,7 @@ def link_scores(
         same_line=same_line,
         occupancy_var=occ_var,
         strength_var=strength_var,
+        speed_mps=predictor.speed_mps[source],
     )
 
 
@@ -486,8 +492,9 @@ def _entry_exit_loglik(
     return entry, exit_, n_before, n_after
 
 
-def _ragged_arange(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """``concatenate([arange(s, s + c) for s, c in zip(starts, counts)])`` without the loop."""
+def ragged_arange(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Runs of consecutive integers, ``concatenate([arange(s, s + c) for s, c in zip(starts,
+    counts)])`` without the loop."""
     total = int(counts.sum())
     if total == 0:
         return np.zeros(0, dtype=np.int64)
@@ -534,7 +541,7 @@ def _candidate_links(
         if sel.size == 0:
             continue
         q_pair = np.repeat(sel, per_pair[sel])
-        q_src = order[_ragged_arange(block_start[a[sel]], per_pair[sel])]
+        q_src = order[ragged_arange(block_start[a[sel]], per_pair[sel])]
         dx = dx_all[q_pair]
         mean, var = predictor.travel(q_src, dx)
         need = (
@@ -549,7 +556,7 @@ def _candidate_links(
         last = np.searchsorted(key, base + hi, side="right")
         count = np.where(open_, last - first, 0)
         src = np.repeat(q_src, count)
-        tgt = order[_ragged_arange(first, count)]
+        tgt = order[ragged_arange(first, count)]
         pair = np.repeat(q_pair, count)
         yield src, tgt, miss[pair], kind[pair]
 
@@ -717,3 +724,18 @@ def track_labels(graph: FlowGraph, flow: np.ndarray) -> np.ndarray:
     in_track = flow[:n] > 0
     labels[in_track] = track_of_start[root[in_track]]
     return labels
+
+
+def track_scores(graph: FlowGraph, flow: np.ndarray, labels: np.ndarray) -> pd.Series:
+    """Log-likelihood ratio of each track in a solution, nats (``−`` the cost of its entry,
+    links and exit), indexed by track label."""
+    flow = np.asarray(flow)
+    used = np.flatnonzero(
+        (flow > 0) & (graph.kind != EdgeKind.DETECTION) & (graph.kind != EdgeKind.RETURN)
+    )
+    exit_ = graph.kind[used] == EdgeKind.EXIT
+    det = np.where(
+        exit_, graph.node_detection(graph.tail[used]), graph.node_detection(graph.head[used])
+    )
+    track = np.asarray(labels)[det]
+    return pd.Series(-graph.cost[used]).groupby(track).sum()

@@ -108,12 +108,41 @@ def track_lanes(features: pd.DataFrame, number: np.ndarray, n_lanes: int) -> np.
     return lane
 
 
+def _fill_satellites(features, number, satellite, position, speed, lane):
+    """Give each satellite the chain's state at its time: position and speed interpolated
+    between the chain's detections, the lane of the nearest one."""
+    t = features["t_on"].to_numpy()
+    chain = (number >= 0) & ~satellite
+    frame = pd.DataFrame({"number": number, "t": t, "x": position, "v": speed, "lane": lane})
+    ordered = frame[chain].sort_values(["number", "t"])
+    sat = np.flatnonzero(satellite & (number >= 0))
+    key = ordered["number"].to_numpy() * 1e7 + ordered["t"].to_numpy()
+    query = number[sat] * 1e7 + t[sat]
+    right = np.clip(np.searchsorted(key, query), 1, max(key.size - 1, 1))
+    left = right - 1
+    same = ordered["number"].to_numpy()
+    ok = (same[np.minimum(left, key.size - 1)] == number[sat]) & (
+        same[np.minimum(right, key.size - 1)] == number[sat]
+    )
+    xs, vs, ls = ordered["x"].to_numpy(), ordered["v"].to_numpy(), ordered["lane"].to_numpy()
+    ts = ordered["t"].to_numpy()
+    span = np.where(ts[right] > ts[left], ts[right] - ts[left], 1.0)
+    w = np.clip((t[sat] - ts[left]) / span, 0.0, 1.0)
+    nearest = np.where(w < 0.5, left, right)
+    position, speed, lane = position.copy(), speed.copy(), lane.copy()
+    position[sat] = np.where(ok, xs[left] + w * (xs[right] - xs[left]), xs[nearest])
+    speed[sat] = np.where(ok, vs[left] + w * (vs[right] - vs[left]), vs[nearest])
+    lane[sat] = ls[nearest]
+    return position, speed, lane
+
+
 def build_result(
     detections: pd.DataFrame,
     features: pd.DataFrame,
     labels: np.ndarray,
     n_lanes: int,
     q: float = SMOOTHING_Q,
+    satellite: np.ndarray | None = None,
 ) -> Result:
     """The contract's result tables from a label per detection.
 
@@ -129,6 +158,10 @@ def build_result(
         Number of lanes of the layout.
     q : float
         Smoothing process noise, m²/s³.
+    satellite : bool array, optional
+        Detections attached to their track beside its chain (a split event's second part, a
+        far-line reading; :mod:`flowtrack.satellites`): assigned to the track but left out
+        of its smoothing and lane reading, and given the state of the chain at their time.
 
     Returns
     -------
@@ -140,8 +173,11 @@ def build_result(
         Track ids are ``T000001``, ... in order of first detection time.
     """
     number = track_order(features, labels)
-    position, speed = smooth_tracks(features, number, q)
-    lane = track_lanes(features, number, n_lanes)
+    chain = number if satellite is None else np.where(satellite, -1, number)
+    position, speed = smooth_tracks(features, chain, q)
+    lane = track_lanes(features, chain, n_lanes)
+    if satellite is not None and satellite.any():
+        position, speed, lane = _fill_satellites(features, number, satellite, position, speed, lane)
     names = np.array(
         [f"T{i + 1:06d}" for i in range(int(number.max()) + 1 if number.size else 0)], dtype=object
     )

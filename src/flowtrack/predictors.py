@@ -1,0 +1,164 @@
+"""Predictions from tracks: what the current tracks say about each vehicle leaving a detection.
+
+A :class:`TrackPredictor` implements :class:`flowtrack.graph.LinkPredictor` from a labelling
+of the detections into tracks (a first solution): a source detection that belongs to a track
+predicts from that track's *causal* state — a constant-velocity Kalman filter over the track's
+detections up to and including the source, its lane, its last field strength seen on every
+lane line, and its magnetic length. Sources in no track fall back to the bare-detection prior.
+
+Re-costing the time-space graph with it and solving again is the iterative re-weighting of the
+global optimiser: a constant-velocity vehicle's consecutive links are not independent, and the
+track state carries what one detection cannot (its speed before a stop, the strength it shows
+the far line of its lane).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from flowtrack import kalman
+from flowtrack.costs import LinkModel
+from flowtrack.graph import DetectionPrior
+from flowtrack.layout import Layout
+from flowtrack.tracks import DETECTION_LEAD_M, SMOOTHING_Q, track_lanes
+
+LANE_CONFIDENCE = 0.98
+"""Probability given to a track's own lane at a source; the rest is shared by the others."""
+
+OCCUPANCY_MEMORY = 4
+"""Detections of a track over which its occupancy is averaged."""
+
+STEADY_SPEED_MPS = 10.0
+"""Below this Kalman speed a vehicle's next arrival is predicted from the local traffic speed
+instead of its own: in a queue a vehicle's speed says little about when it moves on."""
+
+
+class TrackPredictor:
+    """Link predictions from each source's track state, for re-costing the graph.
+
+    Parameters
+    ----------
+    features : DataFrame
+        :func:`flowtrack.features.detection_features` of the detections.
+    layout : Layout
+    model : LinkModel
+    labels : int array (n_detections,)
+        Track of each detection (−1: none), e.g. a previous solution's ``labels_``.
+    q : float
+        White-acceleration intensity of the CV filter, m²/s³.
+
+    Notes
+    -----
+    The state at a source is *filtered*, not smoothed: it uses the track's detections up to
+    the source only, so re-costing does not reward the current solution's own future links
+    over their alternatives. The Kalman prior of a track's first detection is its
+    occupancy-speed prior with a wide variance; the first few links of a track are therefore
+    scored about as loosely as the bare-detection prior scores them.
+    """
+
+    def __init__(
+        self,
+        features: pd.DataFrame,
+        layout: Layout,
+        model: LinkModel,
+        labels: np.ndarray,
+        q: float = SMOOTHING_Q,
+    ):
+        self.model = model
+        self.q = q
+        self._prior = DetectionPrior(features, layout, model)
+        labels = np.asarray(labels)
+        n = len(features)
+        self.tracked = labels >= 0
+        rows = np.flatnonzero(self.tracked)
+        self.speed_mps = self._prior.speed_mps.copy()
+        self._x = np.zeros((n, 2))
+        self._P = np.zeros((n, 2, 2))
+        self._log_occ = np.zeros(n)
+        self._log_occ_var = np.zeros(n)
+        self._line_strength = np.full((n, layout.n_lines), np.nan)
+        self._lane_prob = self._prior.lane_prob(np.arange(n)).copy()
+        if rows.size == 0:
+            return
+        t = features["t_on"].to_numpy()[rows]
+        z = features["x_m"].to_numpy()[rows] - DETECTION_LEAD_M
+        padded = kalman.pad_tracks(labels[rows], t, z)
+        first = np.zeros(padded.track.size, dtype=np.intp)
+        first[padded.row[padded.col == 0]] = np.flatnonzero(padded.col == 0)
+        v0 = self.speed_mps[rows][first]
+        x0, P0 = kalman.initial_state("cv", padded.z[:, 0], v0, 4.0, (0.5 * v0) ** 2 + 1.0)
+        r = kalman.measurement_variance(v0)[:, None]
+        filtered = kalman.filter_batch(padded.t, padded.z, x0, P0, q, r)
+        self._x[rows] = filtered.x[padded.row, padded.col]
+        self._P[rows] = filtered.P[padded.row, padded.col]
+        speed = np.maximum(self._x[rows, 1], model.v_min_mps)
+        self.speed_mps[rows] = speed
+
+        # Causal running statistics along each track in time order.
+        order = rows[np.lexsort((t, labels[rows]))]
+        group = labels[order]
+        log_occ = pd.Series(np.log(features["occupancy_s"].to_numpy()[order]))
+        recent = log_occ.groupby(group).rolling(OCCUPANCY_MEMORY, min_periods=1)
+        count = recent.count().to_numpy()
+        self._log_occ[order] = recent.mean().to_numpy()
+        # The mean of the last few readings: their quantisation noise averages out.
+        self._log_occ_var[order] = self._prior.signature(order, order, order >= 0)[1] / count
+        line = features["line"].to_numpy()[order]
+        strength = features["log_strength"].to_numpy()[order]
+        for j in range(layout.n_lines):
+            on_line = pd.Series(np.where(line == j, strength, np.nan))
+            self._line_strength[order, j] = on_line.groupby(group).ffill().to_numpy()
+        lane = track_lanes(features, labels, layout.n_lanes)[rows]
+        other = (1.0 - LANE_CONFIDENCE) / max(layout.n_lanes - 1, 1)
+        prob = np.full((rows.size, layout.n_lanes), other if layout.n_lanes > 1 else 1.0)
+        prob[np.arange(rows.size), lane] = LANE_CONFIDENCE if layout.n_lanes > 1 else 1.0
+        self._lane_prob[rows] = prob
+        self._line = features["line"].to_numpy()
+
+    def travel(self, source, dx_m):
+        """Travel time (s) over ``dx_m`` from the source's Kalman state, and its variance (s²)."""
+        source = np.asarray(source)
+        mean, var = self._prior.travel(source, dx_m)
+        tracked = self.tracked[source] & (self.speed_mps[source] >= STEADY_SPEED_MPS)
+        if tracked.any():
+            src = source[tracked]
+            x, P = self._x[src], self._P[src]
+            target = x[:, 0] + np.asarray(dx_m, dtype=float)[tracked]
+            tau, tau_var = kalman.predict_arrival(x, P, target, self.q, v_min=self.model.v_min_mps)
+            mean, var = mean.copy(), var.copy()
+            mean[tracked], var[tracked] = tau, tau_var
+        return mean, var
+
+    def lane_prob(self, source):
+        """The source's track lane (confidence :data:`LANE_CONFIDENCE`), (n, n_lanes)."""
+        return self._lane_prob[np.asarray(source)]
+
+    def signature(self, source, target, same_line):
+        """Log occupancy and log strength expected at the target, their variances, and
+        whether the strength is predicted from a reading on the target's own line.
+
+        Occupancy: the mean of the track's last :data:`OCCUPANCY_MEMORY` log occupancies.
+        Strength: the track's last reading on the target's line where it has one, else the
+        source's.
+        """
+        source, target = np.asarray(source), np.asarray(target)
+        log_occ, occ_var, log_str, str_var, same = self._prior.signature(source, target, same_line)
+        tracked = self.tracked[source]
+        if not tracked.any():
+            return log_occ, occ_var, log_str, str_var, same
+        log_occ, occ_var, log_str, same = (
+            log_occ.copy(),
+            occ_var.copy(),
+            log_str.copy(),
+            same.copy(),
+        )
+        src = source[tracked]
+        log_occ[tracked] = self._log_occ[src]
+        occ_var[tracked] = self._log_occ_var[src]
+        on_line = self._line_strength[src, self._line[target[tracked]]]
+        known = np.isfinite(on_line)
+        idx = np.flatnonzero(tracked)
+        log_str[idx[known]] = on_line[known]
+        same[idx[known]] = True
+        return log_occ, occ_var, log_str, str_var, same

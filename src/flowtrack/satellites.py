@@ -1,0 +1,187 @@
+"""Satellite detections: the extra events a vehicle leaves beside its chain of detections.
+
+A vehicle's track is a chain along its lane's sensors. Two kinds of real detections do not
+fit in that chain: the second part of a *split* event (a long vehicle whose field dips between
+axles fires the same sensor twice) and a *far-line* detection (a heavy vehicle seen by the
+outer line of the next lane, on the side facing it). Left to the chain, they are called
+false, or worse, the far-line ones form a "ghost" track in the next lane.
+
+A single-commodity flow cannot hang a satellite on a chain: flow that enters a node may leave
+by any of its edges, so a satellite detour would be a back door between chains. Satellites
+are therefore attached after the flow is solved, by :func:`absorb`, which compares
+likelihoods: each candidate satellite's score against the best host detection of another
+track (:func:`flowtrack.costs.split_loglik`, :func:`flowtrack.costs.far_loglik`), and each
+track made only of candidate satellites against its own score in the solution. A track is
+dissolved into satellites when they explain its detections better than it does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from flowtrack import costs
+from flowtrack.costs import LinkModel
+from flowtrack.graph import ragged_arange
+from flowtrack.layout import Layout
+
+MAX_SPLIT_GAP_S = 5.0
+"""Longest gap between the two parts of a split event considered, s."""
+
+
+def split_candidates(model: LinkModel, features: pd.DataFrame) -> pd.DataFrame:
+    """Each detection and the next one at its sensor, where that can be a split's second part.
+
+    Returns ``host``, ``satellite`` (detection rows) and ``score`` (nats, positive ones
+    only).
+    """
+    sensor = features["sensor"].to_numpy()
+    t_on = features["t_on"].to_numpy(dtype=float)
+    order = np.lexsort((np.arange(t_on.size), t_on, sensor))
+    a, b = order[:-1], order[1:]
+    same = sensor[a] == sensor[b]
+    a, b = a[same], b[same]
+    gap = t_on[b] - features["t_off"].to_numpy(dtype=float)[a]
+    slack = 4.0 * np.sqrt(2.0) * model.sigma_time_s
+    ok = (gap >= -slack) & (gap <= MAX_SPLIT_GAP_S)
+    a, b, gap = a[ok], b[ok], gap[ok]
+    strength = features["log_strength"].to_numpy()
+    side = features["side"].to_numpy()
+    score = costs.split_loglik(model, gap, strength[b] - strength[a], side[a] == side[b])
+    return _positive(a, b, score)
+
+
+def far_candidates(
+    model: LinkModel,
+    features: pd.DataFrame,
+    layout: Layout,
+    speed_mps: np.ndarray,
+    lane: np.ndarray,
+) -> pd.DataFrame:
+    """Detections on a line that does not bound a passing vehicle's lane, co-timed with it.
+
+    For each host detection on a line bounding its vehicle's ``lane``, the detections at the
+    sensors of the outer lines of the neighbouring lanes within one and a half sensor
+    spacings, near the time the vehicle passes them at ``speed_mps``.
+
+    Returns ``host``, ``satellite`` and ``score`` (nats, positive ones only).
+    """
+    sensor = features["sensor"].to_numpy().astype(np.int64)
+    t_on = features["t_on"].to_numpy(dtype=float)
+    x = features["x_m"].to_numpy(dtype=float)
+    empty = _positive(*(np.zeros(0, dtype=np.int64),) * 2, np.zeros(0))
+    if t_on.size == 0 or layout.n_lanes < 2:
+        return empty
+    spacing = float(np.median(np.diff(np.sort(layout.x_m[layout.line == 0]))))
+    reach = 1.5 * spacing
+    order = np.lexsort((np.arange(t_on.size), t_on, sensor))
+    t0 = float(t_on.min())
+    stride = float(t_on.max() - t0) + reach / model.v_min_mps + 10.0
+    key = sensor[order] * stride + (t_on[order] - t0)
+    parts = []
+    for k in range(layout.n_lanes):
+        hosts = np.flatnonzero(
+            (lane == k)
+            & ((features["line"].to_numpy() == k) | (features["line"].to_numpy() == k + 1))
+        )
+        far = np.flatnonzero((layout.line == k - 1) | (layout.line == k + 2))
+        if hosts.size == 0 or far.size == 0:
+            continue
+        far_x = layout.x_m[far]
+        by_x = np.argsort(far_x)
+        lo = np.searchsorted(far_x[by_x], x[hosts] - reach, side="left")
+        hi = np.searchsorted(far_x[by_x], x[hosts] + reach, side="right")
+        q_host = np.repeat(hosts, hi - lo)
+        q_sensor = far[by_x][ragged_arange(lo, hi - lo)]
+        dx = layout.x_m[q_sensor] - x[q_host]
+        mean, var = costs.travel_prediction(model, dx, speed_mps[q_host])
+        var = (
+            var + 2.0 * model.sigma_time_s**2 + model.p_time_outlier * model.sigma_time_outlier_s**2
+        )
+        half = 4.0 * np.sqrt(var)
+        base = q_sensor * stride + (t_on[q_host] - t0 + mean)
+        first = np.searchsorted(key, base - half, side="left")
+        count = np.searchsorted(key, base + half, side="right") - first
+        a = np.repeat(q_host, count)
+        b = order[ragged_arange(first, count)]
+        j = np.repeat(np.arange(q_host.size), count)
+        strength = features["log_strength"].to_numpy()
+        time = costs.time_loglik(
+            model, t_on[b] - t_on[a], mean[j], var[j] - 2 * model.sigma_time_s**2
+        )
+        score = costs.far_loglik(
+            model,
+            time,
+            np.full(a.size, k),
+            features["line"].to_numpy()[b],
+            features["side"].to_numpy()[b],
+            strength[b] - strength[a],
+        )
+        parts.append(_positive(a, b, score))
+    return pd.concat([empty, *parts], ignore_index=True) if parts else empty
+
+
+def _positive(host, satellite, score) -> pd.DataFrame:
+    keep = np.isfinite(score) & (score > 0)
+    return pd.DataFrame(
+        {
+            "host": np.asarray(host)[keep].astype(np.int64),
+            "satellite": np.asarray(satellite)[keep].astype(np.int64),
+            "score": np.asarray(score, dtype=float)[keep],
+        }
+    )
+
+
+def absorb(
+    labels: np.ndarray,
+    candidates: pd.DataFrame,
+    track_score: pd.Series,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Attach satellites to their hosts' tracks where that explains the data better.
+
+    Parameters
+    ----------
+    labels : int array (n_detections,)
+        Track of each detection, −1 false.
+    candidates : DataFrame
+        ``host``, ``satellite``, ``score`` (nats) from :func:`split_candidates` and
+        :func:`far_candidates`.
+    track_score : Series
+        Log-likelihood ratio of each track in the solution (nats), indexed by label.
+
+    Returns
+    -------
+    labels : int array
+        New labels: a false detection with a positive satellite score joins its best host's
+        track; a track all of whose detections are candidate satellites of other tracks is
+        dissolved into them when their scores sum to more than its own.
+    satellite : bool array
+        Detections now attached as satellites.
+
+    Notes
+    -----
+    Greedy and local: a satellite takes its single best host, and hosts inside a dissolved
+    track are not used (decided in one round). It never breaks or merges chains.
+    """
+    labels = np.asarray(labels).copy()
+    is_sat = np.zeros(labels.size, dtype=bool)
+    if candidates.empty:
+        return labels, is_sat
+    c = candidates.assign(
+        host_track=labels[candidates["host"]], sat_track=labels[candidates["satellite"]]
+    )
+    c = c[(c["host_track"] >= 0) & (c["host_track"] != c["sat_track"])]
+    best = c.sort_values(["satellite", "score", "host"], ascending=[True, False, True])
+    best = best.drop_duplicates("satellite")
+    # Tracks every member of which is a candidate satellite, and what dissolving them yields.
+    in_track = best[best["sat_track"] >= 0]
+    size = pd.Series(labels[labels >= 0]).value_counts()
+    gain = in_track.groupby("sat_track")["score"].agg(["sum", "size"])
+    whole = gain[gain["size"].to_numpy() == size.reindex(gain.index).to_numpy()]
+    dissolve = whole.index[whole["sum"].to_numpy() > track_score.reindex(whole.index).to_numpy()]
+    best = best[~best["host_track"].isin(dissolve)]
+    take = (best["sat_track"] < 0) | best["sat_track"].isin(dissolve)
+    best = best[take]
+    labels[best["satellite"].to_numpy()] = best["host_track"].to_numpy()
+    is_sat[best["satellite"].to_numpy()] = True
+    return labels, is_sat
