@@ -418,19 +418,23 @@ def link_loglik(
     occupancy_var=0.0,
     strength_var=0.0,
     speed_mps=None,
+    log_null_density=None,
 ) -> pd.DataFrame:
     """Full link score, term by term, for ``n`` candidate links (all arguments length ``n``).
 
     Returns a frame with columns ``time``, ``lane``, ``occupancy``, ``strength``, ``detect``,
     ``total`` (log-likelihood ratios, nats) and ``target_lane`` (int). ``total`` includes
-    ``-log λ_f``; the trackers use ``cost = -total``.
+    ``−log`` of the target's density under the alternative: ``log_null_density`` where
+    given (see :func:`null_log_density`), else ``log λ_f``; the trackers use
+    ``cost = −total``.
     """
     time = time_loglik(model, dt_s, mean_s, var_s2)
     lane, target_lane = lane_loglik(model, source_lane_prob, line, side, dx_m)
     occ = occupancy_loglik(model, occupancy_s, predicted_log_occupancy, occupancy_var, speed_mps)
     strength = strength_loglik(model, log_strength, predicted_log_strength, same_line, strength_var)
     detect = detect_loglik(model, n_missed)
-    total = time + lane + occ + strength + detect - model.log_false_density
+    null = model.log_false_density if log_null_density is None else log_null_density
+    total = time + lane + occ + strength + detect - null
     return pd.DataFrame(
         {
             "time": time,
@@ -488,14 +492,36 @@ def far_loglik(
     return time + np.log(reading) + strength - model.log_false_density
 
 
-def entry_loglik(model: LinkModel, n_missed_before: np.ndarray, at_edge: np.ndarray) -> np.ndarray:
+def null_log_density(
+    model: LinkModel, n_detections: int, satellite: np.ndarray, satellite_score: np.ndarray
+) -> np.ndarray:
+    """log density of each detection (1/s) when it starts no link of its own: false, or a
+    satellite of another vehicle's detection (a split part, a far-line reading).
+
+    ``satellite`` / ``satellite_score`` are candidate pairs' satellites and their scores
+    against false (:func:`split_loglik`, :func:`far_loglik`):
+    ``log λ_f + log(1 + Σ exp(score))``. A far-line reading beside a truck is then no cheap
+    start for a "ghost" track in the next lane, nor a split part for a second one.
+    """
+    extra = np.zeros(n_detections)
+    np.add.at(
+        extra, np.asarray(satellite, dtype=np.int64), np.exp(np.minimum(satellite_score, 50.0))
+    )
+    return model.log_false_density + np.log1p(extra)
+
+
+def entry_loglik(
+    model: LinkModel, n_missed_before: np.ndarray, at_edge: np.ndarray, log_null_density=None
+) -> np.ndarray:
     """Score of a detection that starts a track (nats).
 
     A vehicle appears at the lane's flow rate; where the track starts at the road's start or
     the window's start (``at_edge``) after ``n_missed_before`` undetected sensors, that costs
-    the misses; anywhere else the track is a break, at probability ``p_break``.
+    the misses; anywhere else the track is a break, at probability ``p_break``. Against the
+    detection's density as false (``log λ_f``) or ``log_null_density`` where given.
     """
-    rate = np.log(model.flow_veh_per_h_lane / 3600.0) - model.log_false_density
+    null = model.log_false_density if log_null_density is None else log_null_density
+    rate = np.log(model.flow_veh_per_h_lane / 3600.0) - null
     edge = np.where(np.asarray(at_edge), 0.0, np.log(model.p_break))
     return rate + detect_loglik(model, n_missed_before) + edge
 

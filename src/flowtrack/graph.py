@@ -76,7 +76,8 @@ from typing import Protocol
 import numpy as np
 import pandas as pd
 
-from flowtrack import costs
+from flowtrack import costs, satellites
+from flowtrack._arrays import ragged_arange
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features, local_speed
 from flowtrack.layout import Layout
@@ -194,6 +195,7 @@ def link_scores(
     source: np.ndarray,
     target: np.ndarray,
     n_missed: np.ndarray,
+    log_null_density: np.ndarray | None = None,
 ) -> pd.DataFrame:
     """Score of each candidate link ``source[e] → target[e]`` (nats, :func:`costs.link_loglik`).
 
@@ -204,6 +206,9 @@ def link_scores(
     predictor : LinkPredictor
     n_missed : array of int
         Sensors missed between the two detections.
+    log_null_density : array (n_detections,), optional
+        Each detection's log density as false or another vehicle's satellite
+        (:func:`detection_null_density`); ``log λ_f`` if omitted.
 
     Returns
     -------
@@ -237,6 +242,7 @@ def link_scores(
         occupancy_var=occ_var,
         strength_var=strength_var,
         speed_mps=predictor.speed_mps[source],
+        log_null_density=None if log_null_density is None else log_null_density[target],
     )
 
 
@@ -472,6 +478,7 @@ def _entry_exit_loglik(
     features: pd.DataFrame,
     speed_mps: np.ndarray,
     window: tuple[float, float],
+    log_null: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Best entry and exit score of each detection (nats) and their miss counts."""
     sensor = features["sensor"].to_numpy()
@@ -481,8 +488,8 @@ def _entry_exit_loglik(
     before = _sensors_within(layout, sensor, x, v * np.maximum(t - window[0], 0.0), ahead=False)
     after = _sensors_within(layout, sensor, x, v * np.maximum(window[1] - t, 0.0), ahead=True)
     zero = np.zeros(t.size)
-    entry_edge = costs.entry_loglik(model, before, True)
-    entry_break = costs.entry_loglik(model, zero, False)
+    entry_edge = costs.entry_loglik(model, before, True, log_null)
+    entry_break = costs.entry_loglik(model, zero, False, log_null)
     exit_edge = costs.exit_loglik(model, after, True)
     exit_break = costs.exit_loglik(model, zero, False)
     entry = np.maximum(entry_edge, entry_break)
@@ -490,16 +497,6 @@ def _entry_exit_loglik(
     n_before = np.where(entry_edge >= entry_break, before, 0)
     n_after = np.where(exit_edge >= exit_break, after, 0)
     return entry, exit_, n_before, n_after
-
-
-def ragged_arange(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Runs of consecutive integers, ``concatenate([arange(s, s + c) for s, c in zip(starts,
-    counts)])`` without the loop."""
-    total = int(counts.sum())
-    if total == 0:
-        return np.zeros(0, dtype=np.int64)
-    offsets = np.cumsum(counts) - counts
-    return np.arange(total, dtype=np.int64) - np.repeat(offsets - starts, counts)
 
 
 def _candidate_links(
@@ -561,6 +558,24 @@ def _candidate_links(
         yield src, tgt, miss[pair], kind[pair]
 
 
+def detection_null_density(
+    model: LinkModel, features: pd.DataFrame, layout: Layout, predictor: LinkPredictor
+) -> np.ndarray:
+    """Each detection's log density (1/s) as no link's target: false, or the split part or
+    far-line reading of another detection's vehicle (:func:`costs.null_log_density`)."""
+    lane = np.argmax(predictor.lane_prob(np.arange(len(features))), axis=1)
+    candidates = pd.concat(
+        [
+            satellites.split_candidates(model, features),
+            satellites.far_candidates(model, features, layout, predictor.speed_mps, lane),
+        ],
+        ignore_index=True,
+    )
+    return costs.null_log_density(
+        model, len(features), candidates["satellite"].to_numpy(), candidates["score"].to_numpy()
+    )
+
+
 def build_graph(
     detections: pd.DataFrame,
     layout: Layout,
@@ -614,7 +629,8 @@ def build_graph(
         empty = np.zeros(0)
         return _assemble(n, (empty,) * 6, (empty,) * 4, window, max_skip)
     predictor = predictor or DetectionPrior(features, layout, model)
-    ends = _entry_exit_loglik(model, layout, features, predictor.speed_mps, window)
+    log_null = detection_null_density(model, features, layout, predictor)
+    ends = _entry_exit_loglik(model, layout, features, predictor.speed_mps, window, log_null)
     entry, exit_ = ends[0], ends[1]
     entry_floor = float(costs.entry_loglik(model, np.zeros(1), False)[0])
     pairs = sensor_pairs(layout, int(max_skip))
@@ -622,7 +638,7 @@ def build_graph(
     for chunk in _candidate_links(model, features, layout, predictor, pairs, exit_, entry_floor):
         for part in range(0, chunk[0].size, _CHUNK):
             src, tgt, miss, kind = (c[part : part + _CHUNK] for c in chunk)
-            scores = link_scores(model, features, predictor, src, tgt, miss)
+            scores = link_scores(model, features, predictor, src, tgt, miss, log_null)
             total = scores["total"].to_numpy()
             # Exact pruning: a link no better than an exit and an entry is never optimal.
             good = np.isfinite(total) & (total > exit_[src] + entry[tgt])

@@ -21,8 +21,8 @@ import numpy as np
 import pandas as pd
 
 from flowtrack import costs
+from flowtrack._arrays import ragged_arange
 from flowtrack.costs import LinkModel
-from flowtrack.graph import ragged_arange
 from flowtrack.layout import Layout
 
 MAX_SPLIT_GAP_S = 5.0
@@ -153,8 +153,9 @@ def absorb(
     -------
     labels : int array
         New labels: a false detection with a positive satellite score joins its best host's
-        track; a track all of whose detections are candidate satellites of other tracks is
-        dissolved into them when their scores sum to more than its own.
+        track; a track whose detections' satellite scores (as satellites of other tracks)
+        sum to more than its own score is dissolved: those detections join their hosts'
+        tracks, the others are left false.
     satellite : bool array
         Detections now attached as satellites.
 
@@ -173,12 +174,9 @@ def absorb(
     c = c[(c["host_track"] >= 0) & (c["host_track"] != c["sat_track"])]
     best = c.sort_values(["satellite", "score", "host"], ascending=[True, False, True])
     best = best.drop_duplicates("satellite")
-    # Tracks every member of which is a candidate satellite, and what dissolving them yields.
-    in_track = best[best["sat_track"] >= 0]
-    size = pd.Series(labels[labels >= 0]).value_counts()
-    gain = in_track.groupby("sat_track")["score"].agg(["sum", "size"])
-    whole = gain[gain["size"].to_numpy() == size.reindex(gain.index).to_numpy()]
-    dissolve = whole.index[whole["sum"].to_numpy() > track_score.reindex(whole.index).to_numpy()]
+    # What dissolving a track yields: its members' satellite scores (the others become false).
+    gain = best[best["sat_track"] >= 0].groupby("sat_track")["score"].sum()
+    dissolve = gain.index[gain.to_numpy() > track_score.reindex(gain.index).to_numpy()]
     best = best[~best["host_track"].isin(dissolve)]
     take = (best["sat_track"] < 0) | best["sat_track"].isin(dissolve)
     best = best[take]
