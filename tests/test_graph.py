@@ -89,7 +89,8 @@ def _unpruned_graph(detections, layout, model, max_skip):
     f = detection_features(detections, layout)
     prior = graph.DetectionPrior(f, layout, model)
     window = (f["t_on"].min(), f["t_on"].max())
-    ends = graph._entry_exit_loglik(model, layout, f, prior.speed_mps, window)
+    log_null = graph.detection_null_density(model, f, layout, prior)
+    ends = graph._entry_exit_loglik(model, layout, f, prior.speed_mps, window, log_null)
     sensor, t = f["sensor"].to_numpy(), f["t_on"].to_numpy()
     src, tgt, miss, kind = [], [], [], []
     for a, b, m, k in sensor_pairs(layout, max_skip).itertuples(index=False):
@@ -100,7 +101,7 @@ def _unpruned_graph(detections, layout, model, max_skip):
         src.append(i[ii]), tgt.append(j[jj]), miss.append(np.full(ii.size, m))
         kind.append(np.full(ii.size, k))
     src, tgt, miss, kind = (np.concatenate(v) for v in (src, tgt, miss, kind))
-    scores = graph.link_scores(model, f, prior, src, tgt, miss)
+    scores = graph.link_scores(model, f, prior, src, tgt, miss, log_null)
     links = (src, tgt, miss, kind, -scores["total"].to_numpy(), scores["target_lane"].to_numpy())
     return graph._assemble(len(f), links, ends, window, max_skip)
 
@@ -148,15 +149,20 @@ def test_entry_is_cheap_only_at_the_edges(scene):
     g = build_graph(detections, layout)
     n = len(detections)
     f = detection_features(detections, layout)
+    model = LinkModel()
+    log_null = graph.detection_null_density(
+        model, f, layout, graph.DetectionPrior(f, layout, model)
+    )
+    # Compare detections nothing else explains (their alternative is being false only).
+    plain = log_null == model.log_false_density
     entry = g.cost[n : 2 * n]
-    first_section = f["x_m"].to_numpy() == 0.0
+    first_section = (f["x_m"].to_numpy() == 0.0) & plain
     late = f["t_on"].to_numpy() > f["t_on"].min() + 5.0
     # Deep inside the road and late in the window a start is a break.
     mid = (f["x_m"].to_numpy() > 100.0) & late
-    assert entry[first_section & late].max() < entry[mid].min()
-    model = LinkModel()
-    expected = -costs.entry_loglik(model, np.zeros(1), False)[0]
-    assert entry[mid] == pytest.approx(np.full(mid.sum(), expected))
+    assert entry[first_section & late].max() < entry[mid & plain].min()
+    expected = -costs.entry_loglik(model, np.zeros(n), False, log_null)
+    assert entry[mid] == pytest.approx(expected[mid])
 
 
 def test_predictor_is_pluggable(scene):
