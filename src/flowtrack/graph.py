@@ -77,7 +77,8 @@ from typing import Protocol
 import numpy as np
 import pandas as pd
 
-from flowtrack import costs
+from flowtrack import costs, satellites
+from flowtrack._arrays import ragged_arange
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features, local_speed
 from flowtrack.layout import Layout
@@ -132,8 +133,10 @@ class LinkPredictor(Protocol):
 
     def signature(
         self, source: np.ndarray, target: np.ndarray, same_line: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Predicted log occupancy, its variance, log strength and its variance at the target.
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Predicted log occupancy, its variance, log strength and its variance at the target,
+        and whether that strength comes from a reading on the target's own line (``same_line``
+        passed through when the prediction is the source's own reading).
 
         May use the target's detection (not its signature) but not its time: the candidate
         search has already used the travel prediction.
@@ -182,7 +185,8 @@ class DetectionPrior:
     def signature(self, source, target, same_line):
         """The source's log occupancy and log strength (the same at the target), variances."""
         zero = np.zeros(np.shape(source))
-        return self._log_occ[source], self._occ_var[source], self._log_strength[source], zero
+        log_occ, occ_var = self._log_occ[source], self._occ_var[source]
+        return log_occ, occ_var, self._log_strength[source], zero, np.asarray(same_line)
 
 
 def link_scores(
@@ -192,6 +196,7 @@ def link_scores(
     source: np.ndarray,
     target: np.ndarray,
     n_missed: np.ndarray,
+    log_null_density: np.ndarray | None = None,
 ) -> pd.DataFrame:
     """Score of each candidate link ``source[e] → target[e]`` (nats, :func:`costs.link_loglik`).
 
@@ -202,6 +207,9 @@ def link_scores(
     predictor : LinkPredictor
     n_missed : array of int
         Sensors missed between the two detections.
+    log_null_density : array (n_detections,), optional
+        Each detection's log density as false or another vehicle's satellite
+        (:func:`detection_null_density`); ``log λ_f`` if omitted.
 
     Returns
     -------
@@ -214,7 +222,9 @@ def link_scores(
     dx = x[target] - x[source]
     same_line = line[source] == line[target]
     mean, var = predictor.travel(source, dx)
-    log_occ, occ_var, log_strength, strength_var = predictor.signature(source, target, same_line)
+    log_occ, occ_var, log_strength, strength_var, same_line = predictor.signature(
+        source, target, same_line
+    )
     return costs.link_loglik(
         model,
         dt_s=t_on[target] - t_on[source],
@@ -232,6 +242,8 @@ def link_scores(
         same_line=same_line,
         occupancy_var=occ_var,
         strength_var=strength_var,
+        speed_mps=predictor.speed_mps[source],
+        log_null_density=None if log_null_density is None else log_null_density[target],
     )
 
 
@@ -467,6 +479,7 @@ def _entry_exit_loglik(
     features: pd.DataFrame,
     speed_mps: np.ndarray,
     window: tuple[float, float],
+    log_null: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Best entry and exit score of each detection (nats) and their miss counts."""
     sensor = features["sensor"].to_numpy()
@@ -476,8 +489,8 @@ def _entry_exit_loglik(
     before = _sensors_within(layout, sensor, x, v * np.maximum(t - window[0], 0.0), ahead=False)
     after = _sensors_within(layout, sensor, x, v * np.maximum(window[1] - t, 0.0), ahead=True)
     zero = np.zeros(t.size)
-    entry_edge = costs.entry_loglik(model, before, True)
-    entry_break = costs.entry_loglik(model, zero, False)
+    entry_edge = costs.entry_loglik(model, before, True, log_null)
+    entry_break = costs.entry_loglik(model, zero, False, log_null)
     exit_edge = costs.exit_loglik(model, after, True)
     exit_break = costs.exit_loglik(model, zero, False)
     entry = np.maximum(entry_edge, entry_break)
@@ -485,15 +498,6 @@ def _entry_exit_loglik(
     n_before = np.where(entry_edge >= entry_break, before, 0)
     n_after = np.where(exit_edge >= exit_break, after, 0)
     return entry, exit_, n_before, n_after
-
-
-def _ragged_arange(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """``concatenate([arange(s, s + c) for s, c in zip(starts, counts)])`` without the loop."""
-    total = int(counts.sum())
-    if total == 0:
-        return np.zeros(0, dtype=np.int64)
-    offsets = np.cumsum(counts) - counts
-    return np.arange(total, dtype=np.int64) - np.repeat(offsets - starts, counts)
 
 
 def _candidate_links(
@@ -535,7 +539,7 @@ def _candidate_links(
         if sel.size == 0:
             continue
         q_pair = np.repeat(sel, per_pair[sel])
-        q_src = order[_ragged_arange(block_start[a[sel]], per_pair[sel])]
+        q_src = order[ragged_arange(block_start[a[sel]], per_pair[sel])]
         dx = dx_all[q_pair]
         mean, var = predictor.travel(q_src, dx)
         need = (
@@ -550,9 +554,27 @@ def _candidate_links(
         last = np.searchsorted(key, base + hi, side="right")
         count = np.where(open_, last - first, 0)
         src = np.repeat(q_src, count)
-        tgt = order[_ragged_arange(first, count)]
+        tgt = order[ragged_arange(first, count)]
         pair = np.repeat(q_pair, count)
         yield src, tgt, miss[pair], kind[pair]
+
+
+def detection_null_density(
+    model: LinkModel, features: pd.DataFrame, layout: Layout, predictor: LinkPredictor
+) -> np.ndarray:
+    """Each detection's log density (1/s) as no link's target: false, or the split part or
+    far-line reading of another detection's vehicle (:func:`costs.null_log_density`)."""
+    lane = np.argmax(predictor.lane_prob(np.arange(len(features))), axis=1)
+    candidates = pd.concat(
+        [
+            satellites.split_candidates(model, features),
+            satellites.far_candidates(model, features, layout, predictor.speed_mps, lane),
+        ],
+        ignore_index=True,
+    )
+    return costs.null_log_density(
+        model, len(features), candidates["satellite"].to_numpy(), candidates["score"].to_numpy()
+    )
 
 
 def build_graph(
@@ -616,7 +638,8 @@ def build_graph(
         empty = np.zeros(0)
         return _assemble(n, (empty,) * 6, (empty,) * 4, window, max_skip)
     predictor = predictor or DetectionPrior(features, layout, model)
-    ends = _entry_exit_loglik(model, layout, features, predictor.speed_mps, window)
+    log_null = detection_null_density(model, features, layout, predictor)
+    ends = _entry_exit_loglik(model, layout, features, predictor.speed_mps, window, log_null)
     is_carried = np.zeros(n, dtype=bool)
     if carried is not None:
         is_carried[np.asarray(carried, dtype=np.int64)] = True
@@ -629,7 +652,7 @@ def build_graph(
     for chunk in _candidate_links(model, features, layout, predictor, pairs, exit_, entry_floor):
         for part in range(0, chunk[0].size, _CHUNK):
             src, tgt, miss, kind = (c[part : part + _CHUNK] for c in chunk)
-            scores = link_scores(model, features, predictor, src, tgt, miss)
+            scores = link_scores(model, features, predictor, src, tgt, miss, log_null)
             total = scores["total"].to_numpy()
             # Exact pruning: a link no better than an exit and an entry is never optimal.
             good = np.isfinite(total) & (total > exit_[src] + entry[tgt]) & ~is_carried[tgt]
@@ -731,3 +754,18 @@ def track_labels(graph: FlowGraph, flow: np.ndarray) -> np.ndarray:
     in_track = flow[:n] > 0
     labels[in_track] = track_of_start[root[in_track]]
     return labels
+
+
+def track_scores(graph: FlowGraph, flow: np.ndarray, labels: np.ndarray) -> pd.Series:
+    """Log-likelihood ratio of each track in a solution, nats (``−`` the cost of its entry,
+    links and exit), indexed by track label."""
+    flow = np.asarray(flow)
+    used = np.flatnonzero(
+        (flow > 0) & (graph.kind != EdgeKind.DETECTION) & (graph.kind != EdgeKind.RETURN)
+    )
+    exit_ = graph.kind[used] == EdgeKind.EXIT
+    det = np.where(
+        exit_, graph.node_detection(graph.tail[used]), graph.node_detection(graph.head[used])
+    )
+    track = np.asarray(labels)[det]
+    return pd.Series(-graph.cost[used]).groupby(track).sum()
