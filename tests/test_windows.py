@@ -111,7 +111,8 @@ def test_stitching_invariants_with_faults(seed):
     tracker = WindowedFlowTracker(**SMALL).fit(detections, sensors)
     labels, layout = tracker.labels_, Layout.from_frame(sensors)
     assert labels.shape == (len(detections),)
-    assert _chain_ok(layout, detections, labels)  # a track never holds a sensor twice
+    # A chain never holds a sensor twice (satellites, e.g. a split's second part, may).
+    assert _chain_ok(layout, detections, np.where(tracker.satellite_, -1, labels))
     # Identities are carried: the windowed result is the global one up to a few links.
     flow = FlowTracker().fit(detections, sensors)
     t = detections["t_on"].to_numpy()

@@ -47,6 +47,9 @@ class TrackPredictor:
         Track of each detection (−1: none), e.g. a previous solution's ``labels_``.
     q : float
         White-acceleration intensity of the CV filter, m²/s³.
+    speed_mps : array, optional
+        Speed prior per detection (m/s) for sources in no track and slow tracks, passed to
+        :class:`flowtrack.graph.DetectionPrior`; :func:`features.local_speed` if omitted.
 
     Notes
     -----
@@ -64,10 +67,11 @@ class TrackPredictor:
         model: LinkModel,
         labels: np.ndarray,
         q: float = SMOOTHING_Q,
+        speed_mps: np.ndarray | None = None,
     ):
         self.model = model
         self.q = q
-        self._prior = DetectionPrior(features, layout, model)
+        self._prior = DetectionPrior(features, layout, model, speed_mps)
         labels = np.asarray(labels)
         n = len(features)
         self.tracked = labels >= 0

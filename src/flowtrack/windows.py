@@ -66,9 +66,11 @@ import pandas as pd
 from flowtrack import costs
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features, local_speed
-from flowtrack.graph import DetectionPrior, build_graph, sensor_pairs, track_labels
+from flowtrack.flow import solve_passes
+from flowtrack.graph import DetectionPrior, sensor_pairs
 from flowtrack.layout import Layout
-from flowtrack.solvers import installed_solvers, solve_flow
+from flowtrack.predictors import TrackPredictor
+from flowtrack.solvers import installed_solvers
 
 WINDOW_S = 60.0
 """Default window length, s."""
@@ -171,6 +173,7 @@ class _Problem:
     model: LinkModel
     solver: str | None
     max_skip: int
+    n_passes: int
     speed: np.ndarray  # local speed of every detection, m/s
     t: np.ndarray  # t_on of every detection, s
     t_sorted: np.ndarray  # t_on in time order
@@ -183,24 +186,34 @@ class _Problem:
 
 @dataclass
 class _State:
-    """What is decided: labels of committed detections and the heads carried forward."""
+    """What is decided: labels of committed detections and the tracks carried forward."""
 
     labels: np.ndarray  # global track id per detection, −1 false or undecided
     committed: np.ndarray  # bool per detection
+    satellite: np.ndarray  # bool per detection: attached beside its track's chain
     when: np.ndarray  # window that committed each detection, −1 not yet
     heads: np.ndarray  # detection indices of the heads, sorted
+    recent: np.ndarray  # (track ids, HISTORY): a track's last committed chain detections
     first_open: int  # position in time order before which everything is committed
     next_id: int
 
-    def open_state(self, p: _Problem, commit: float) -> tuple[np.ndarray, np.ndarray, int]:
-        """What the next windows see of the past: the heads, the detections up to ``commit``
-        left open (behind a later detection of their own track), and the next track id."""
+    def open_state(self, p: _Problem, commit: float) -> tuple:
+        """What the next windows see of the past: the heads, their tracks' recent chain
+        detections, the detections up to ``commit`` left open (behind a later detection of
+        their own track), and the next track id."""
         stop = int(np.searchsorted(p.t_sorted, commit, side="right"))
         rows = p.by_time[self.first_open : stop]
-        return self.heads.copy(), np.sort(rows[~self.committed[rows]]), self.next_id
+        left = np.sort(rows[~self.committed[rows]])
+        return self.heads.copy(), self.recent[self.labels[self.heads]], left, self.next_id
 
 
-def _problem(detections, layout, model, solver, max_skip, window_s, overlap_s, origin_s):
+HISTORY = 8
+"""Committed chain detections of a carried track from which its state is predicted: enough
+for the Kalman speed to forget its prior, the occupancy mean, the last strength on each line
+and the lane vote (:class:`flowtrack.predictors.TrackPredictor`)."""
+
+
+def _problem(detections, layout, model, solver, max_skip, n_passes, window_s, overlap_s, origin_s):
     features = detection_features(detections, layout, model.effective_length_m)
     features = features.reset_index(drop=True)
     t = features["t_on"].to_numpy(dtype=float)
@@ -221,6 +234,7 @@ def _problem(detections, layout, model, solver, max_skip, window_s, overlap_s, o
         model=model,
         solver=solver,
         max_skip=max_skip,
+        n_passes=n_passes,
         speed=local_speed(features, v_min_mps=model.v_min_mps, v_max_mps=model.v_max_mps),
         t=t,
         t_sorted=t[by_time],
@@ -247,11 +261,31 @@ def _initial_state(p: _Problem, k: int) -> _State:
     return _State(
         labels=np.full(n, -1, dtype=np.int64),
         committed=committed,
+        satellite=np.zeros(n, dtype=bool),
         when=np.full(n, -1, dtype=np.int32),
         heads=np.zeros(0, dtype=np.int64),
+        recent=np.full((0, HISTORY), -1, dtype=np.int64),
         first_open=first_open,
         next_id=0,
     )
+
+
+class _Rows:
+    """A :class:`flowtrack.graph.LinkPredictor` read through an index: detection ``i`` of
+    the window is row ``index[i]`` of the predictor's detections."""
+
+    def __init__(self, predictor, index: np.ndarray):
+        self.predictor, self.index = predictor, index
+        self.speed_mps = predictor.speed_mps[index]
+
+    def travel(self, source, dx_m):
+        return self.predictor.travel(self.index[source], dx_m)
+
+    def lane_prob(self, source):
+        return self.predictor.lane_prob(self.index[source])
+
+    def signature(self, source, target, same_line):
+        return self.predictor.signature(self.index[source], self.index[target], same_line)
 
 
 def _solve_window(p: _Problem, state: _State, k: int) -> dict:
@@ -259,7 +293,6 @@ def _solve_window(p: _Problem, state: _State, k: int) -> dict:
 
     Returns the window's record (sizes and timings).
     """
-    start_clock = time.perf_counter()
     w = p.grid.iloc[k]
     last = k == len(p.grid) - 1
     hi = int(np.searchsorted(p.t_sorted, w["end"], side="right")) if not last else p.t.size
@@ -280,67 +313,119 @@ def _solve_window(p: _Problem, state: _State, k: int) -> dict:
         state.heads = heads[p.t[heads] + p.reach_s[heads] >= p.t[free].min()]
     record.update(free=int(free.size), carried=int(state.heads.size))
     if free.size == 0:
-        return {**record, "edges": 0, "tracks": 0, "build_s": 0.0, "solve_s": 0.0}
+        return {**record, "edges": 0, "tracks": 0, "passes": 0, "build_s": 0.0, "solve_s": 0.0}
 
     rows = np.concatenate([state.heads, free])
     order = np.argsort(rows, kind="stable")
     rows = rows[order]
     carried = np.flatnonzero(order < state.heads.size)
-    features = p.features.iloc[rows].reset_index(drop=True)
-    predictor = DetectionPrior(features, p.layout, p.model, speed_mps=p.speed[rows])
+    # The carried tracks' recent chain detections give their state to the track predictor.
+    history = state.recent[state.labels[state.heads]].ravel()
+    history = np.setdiff1d(history[history >= 0], rows)
+    context = np.concatenate([history, rows])
+    context_features = p.features.iloc[context].reset_index(drop=True)
+    in_window = np.arange(history.size, context.size)
+    offset = state.next_id
+
+    def track_predictor(chain):
+        # Window tracks through a head take the head's identity, the others new numbers.
+        identity = _identities(chain, carried, state.labels[rows[carried]], offset)
+        labels = np.concatenate([state.labels[history], np.where(chain >= 0, identity[chain], -1)])
+        predictor = TrackPredictor(
+            context_features, p.layout, p.model, labels, speed_mps=p.speed[context]
+        )
+        return _Rows(predictor, in_window)
+
+    features = context_features.iloc[in_window].reset_index(drop=True)
     end = p.span[1] if last else min(float(w["end"]), p.span[1])
-    # build_graph reads the detections only to compute features, which are given.
-    graph = build_graph(
+    found = solve_passes(
         features,
         p.layout,
         p.model,
+        solver=p.solver,
         max_skip=p.max_skip,
         window=(p.span[0], end),
-        predictor=predictor,
-        features=features,
+        n_passes=p.n_passes,
         carried=carried,
+        prior=DetectionPrior(features, p.layout, p.model, speed_mps=p.speed[rows]),
+        track_predictor=track_predictor,
     )
-    built = time.perf_counter()
-    solution = solve_flow(graph, p.solver)
-    solved = time.perf_counter()
-    local = track_labels(graph, solution.flow).astype(np.int64)
-    _commit(p, state, rows, local, carried, float(w["commit"]), k)
+    _commit(p, state, rows, found, carried, float(w["commit"]), k)
     return {
         **record,
-        "edges": graph.n_edges,
-        "tracks": solution.n_tracks,
-        "build_s": built - start_clock,
-        "solve_s": solved - built,
+        "edges": found.graph.n_edges,
+        "tracks": found.solution.n_tracks,
+        "passes": len(found.passes),
+        "build_s": float(found.passes["build_s"].sum()),
+        "solve_s": float(found.passes["solve_s"].sum()),
     }
 
 
-def _commit(p: _Problem, state: _State, rows, local, carried, commit: float, k: int) -> None:
-    """Give the window's tracks their identities and fix what lies before ``commit``."""
+def _identities(local, carried, carried_ids, next_id: int) -> np.ndarray:
+    """Global id of each local track: a carried detection's track keeps its id, the others
+    are numbered from ``next_id`` in local order."""
     n_local = int(local.max(initial=-1)) + 1
     identity = np.full(n_local, -1, dtype=np.int64)
-    identity[local[carried]] = state.labels[rows[carried]]
+    identity[local[carried]] = carried_ids
     new = np.flatnonzero(identity < 0)
-    identity[new] = state.next_id + np.arange(new.size)
-    state.next_id += int(new.size)
+    identity[new] = next_id + np.arange(new.size)
+    return identity
+
+
+def _commit(p: _Problem, state: _State, rows, found, carried, commit: float, k: int) -> None:
+    """Give the window's tracks their identities and fix what lies before ``commit``."""
+    chain, labels = found.chain.astype(np.int64), found.labels.astype(np.int64)
+    identity = _identities(labels, carried, state.labels[rows[carried]], state.next_id)
+    state.next_id += int(np.sum(identity >= state.next_id))
 
     t = p.t[rows]
-    tracked = np.flatnonzero(local >= 0)
+    tracked = np.flatnonzero(chain >= 0)
     # Each track's chain in (x, line) order; it is committed up to its first late detection.
-    chain = tracked[np.lexsort((p.rank[rows[tracked]], local[tracked]))]
-    is_late = t[chain] > commit
+    link = tracked[np.lexsort((p.rank[rows[tracked]], chain[tracked]))]
+    is_late = t[link] > commit
     late = np.cumsum(is_late)
-    group_start = np.r_[True, local[chain][1:] != local[chain][:-1]]
+    group_start = np.r_[True, chain[link][1:] != chain[link][:-1]]
     late_before_group = np.maximum.accumulate(np.where(group_start, late - is_late, 0))
-    done = chain[late == late_before_group]
-    false = np.flatnonzero((local < 0) & (t <= commit))
-    state.labels[rows[done]] = identity[local[done]]
-    decided = np.concatenate([rows[done], rows[false]])
+    done = link[late == late_before_group]
+    # A satellite is committed with its track once the track has a committed identity.
+    known = np.zeros(identity.size, dtype=bool)
+    known[labels[done]] = True
+    sat = np.flatnonzero(found.satellite & (t <= commit) & (labels >= 0))
+    sat = sat[known[labels[sat]]]
+    false = np.flatnonzero((labels < 0) & (t <= commit))
+    assigned = np.concatenate([done, sat])
+    state.labels[rows[assigned]] = identity[labels[assigned]]
+    state.satellite[rows[sat]] = True
+    decided = np.concatenate([rows[assigned], rows[false]])
     decided = decided[~state.committed[decided]]  # the heads were decided before
     state.committed[decided] = True
     state.when[decided] = k
-    # The head of a track is its last committed detection in chain order.
-    is_last = np.r_[local[done][1:] != local[done][:-1], True][: done.size]
+    # The head of a track is its last committed chain detection; keep its recent ones.
+    is_last = np.r_[chain[done][1:] != chain[done][:-1], True][: done.size]
     state.heads = np.sort(rows[done[is_last]])
+    _remember(state, rows[done], identity[labels[done]])
+
+
+def _remember(state: _State, rows: np.ndarray, ids: np.ndarray) -> None:
+    """Add newly committed chain detections (``rows``, in chain order within each track id
+    ``ids``) to their tracks' ``recent``, keeping the last :data:`HISTORY` of each."""
+    if state.recent.shape[0] < state.next_id:
+        grown = np.full((max(state.next_id, 2 * state.recent.shape[0]), HISTORY), -1, np.int64)
+        grown[: state.recent.shape[0]] = state.recent
+        state.recent = grown
+    touched = np.unique(ids)
+    old = state.recent[touched].ravel()
+    old_ids = np.repeat(touched, HISTORY)
+    keep = (old >= 0) & ~np.isin(old, rows)  # a carried head comes back among the new rows
+    # Old entries first, then the new ones: a stable sort by id keeps the chain order.
+    members = np.concatenate([old[keep], rows])
+    owner = np.concatenate([old_ids[keep], ids])
+    order = np.argsort(owner, kind="stable")
+    members, owner = members[order], owner[order]
+    from_end = np.searchsorted(owner, owner, side="right") - np.arange(owner.size)
+    take = from_end <= HISTORY
+    state.recent[touched] = -1
+    state.recent[owner[take], HISTORY - from_end[take]] = members[take]
 
 
 def _run_windows(p: _Problem, state: _State, ks, progress=None, snapshots=None) -> list[dict]:
@@ -367,7 +452,7 @@ def _speculate(first: int):
     records = _run_windows(p, state, range(first, len(p.grid)), snapshots=snapshots)
     for record in records:
         record["process"] = 1
-    return state.labels, state.when, state.next_id, snapshots, records
+    return state.labels, state.satellite, state.when, state.next_id, snapshots, records
 
 
 def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict]]:
@@ -390,18 +475,17 @@ def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict]]:
         with ProcessPoolExecutor(1, mp_context=mp.get_context("fork")) as pool:
             future = pool.submit(_speculate, half)
             records = _run_windows(p, state, range(half), progress)
-            labels, when, next_id, snapshots, spec = future.result()
+            labels, satellite, when, next_id, snapshots, spec = future.result()
     finally:
         _SHARED.clear()
     for k in range(half, total):
         records.append(_solve_window(p, state, k))
         if progress is not None:
             progress(k + 1, total)
-        heads, left, _ = state.open_state(p, float(p.grid["commit"].iloc[k]))
-        theirs_heads, theirs_left, theirs_next = snapshots[k - half]
-        if np.array_equal(heads, theirs_heads) and np.array_equal(left, theirs_left):
+        ours, theirs = state.open_state(p, float(p.grid["commit"].iloc[k])), snapshots[k - half]
+        if all(np.array_equal(a, b) for a, b in zip(ours[:3], theirs[:3], strict=True)):
             # From here on the worker saw what this process would see: take its decisions.
-            _splice(state, heads, labels, when, k, theirs_next, next_id)
+            _splice(state, ours[0], labels, satellite, when, k, theirs[3], next_id)
             records.extend(spec[k + 1 - half :])
             break
     if progress is not None:
@@ -409,7 +493,9 @@ def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict]]:
     return state, records
 
 
-def _splice(state: _State, heads, labels, when, k: int, their_next: int, their_end: int) -> None:
+def _splice(
+    state: _State, heads, labels, satellite, when, k: int, their_next: int, their_end: int
+) -> None:
     """Take over what the worker committed after window ``k``.
 
     A worker track through a head takes the head's identity. The worker numbered the tracks
@@ -426,6 +512,7 @@ def _splice(state: _State, heads, labels, when, k: int, their_next: int, their_e
     pos = np.searchsorted(theirs[order], out[through])
     out[through] = state.labels[heads[order[pos]]]
     state.labels[later] = out
+    state.satellite[later] = satellite[later]
     state.committed[later] = True
     state.when[later] = when[later]
     state.next_id = their_end + shift
@@ -450,6 +537,9 @@ class WindowedFlowTracker:
         Overlap of consecutive windows, s; the commit time is in its middle. Default 20.
     max_skip : int
         Most sensors of a lane's sequence a link may skip (missed detections). Default 3.
+    n_passes : int
+        Solves per window at most: the iterative re-weighting of
+        :class:`flowtrack.flow.FlowTracker`. Default 3.
     origin_s : float, optional
         Phase of the window grid: a window starts here (s). Default the first ``t_on``.
     n_jobs : int
@@ -463,14 +553,16 @@ class WindowedFlowTracker:
     labels_ : int64 array (n_detections,)
         Track of each detection in input row order, −1 for a detection judged false. Track
         numbers are identities (a carried track keeps its number), not in any order.
+    satellite_ : bool array (n_detections,)
+        Detections attached beside their track's chain (:mod:`flowtrack.satellites`).
     n_tracks_ : int
     features_ : DataFrame
         :func:`flowtrack.features.detection_features` of the detections.
     windows_ : DataFrame
         One row per window: ``window``, ``start``, ``end``, ``commit`` (s), ``free``
         (detections not committed before it), ``carried`` (heads it received), ``edges``,
-        ``tracks``, ``build_s`` and ``solve_s`` (wall time, s), ``process`` (0 this one, 1
-        the worker whose decisions were taken over when ``n_jobs = 2``).
+        ``tracks``, ``passes``, ``build_s`` and ``solve_s`` (wall time, s), ``process`` (0
+        this one, 1 the worker whose decisions were taken over when ``n_jobs = 2``).
     result_ : Result
         :func:`flowtrack.tracks.build_result` of the labels.
     timings_ : dict
@@ -486,6 +578,7 @@ class WindowedFlowTracker:
         window_s: float = WINDOW_S,
         overlap_s: float = OVERLAP_S,
         max_skip: int = 3,
+        n_passes: int = 3,
         origin_s: float | None = None,
         n_jobs: int = 1,
         progress=None,
@@ -495,6 +588,7 @@ class WindowedFlowTracker:
         self.window_s = window_s
         self.overlap_s = overlap_s
         self.max_skip = max_skip
+        self.n_passes = n_passes
         self.origin_s = origin_s
         self.n_jobs = n_jobs
         self.progress = progress
@@ -525,6 +619,7 @@ class WindowedFlowTracker:
             # Resolved once: probing every backend costs milliseconds per window.
             self.solver or next(iter(installed_solvers()), None),
             int(self.max_skip),
+            int(self.n_passes),
             self.window_s,
             self.overlap_s,
             self.origin_s,
@@ -533,10 +628,12 @@ class WindowedFlowTracker:
         state, records = _run(p, int(self.n_jobs), self.progress)
         decided = time.perf_counter()
         self.features_ = p.features
-        self.labels_ = state.labels
+        self.labels_, self.satellite_ = state.labels, state.satellite
         self.n_tracks_ = int(np.unique(state.labels[state.labels >= 0]).size)
         self.windows_ = pd.DataFrame(records)
-        self.result_ = build_result(detections, p.features, state.labels, layout.n_lanes)
+        self.result_ = build_result(
+            detections, p.features, state.labels, layout.n_lanes, satellite=state.satellite
+        )
         done = time.perf_counter()
         self.timings_ = {
             "features": featured - begin,

@@ -1,0 +1,269 @@
+"""The windowed flow tracker at the paper's road-test scale: end to end, scaling, grid shift.
+
+Three experiments, each run in its own process so that its peak memory is its own (the worker
+of ``--jobs 2`` is counted: the peak of this process plus the worker's):
+
+- ``hour``: the paper's road (1.64 km, two lanes, sensors every 15 m on three lines = 330
+  sensors) for one hour at the simulator's capacity (demand 2,000 veh/h/lane; the entrance
+  lets about 1,850 through), read from CSV, tracked with ``WindowedFlowTracker`` (60 s windows,
+  20 s overlap), written as the contract's CSV result: read / features / windows (build and
+  solve, summed over windows) / result tables / write, per-window statistics, peak memory.
+  ``--big`` adds a 4,600 s case of about 1.0 M detections.
+- ``scaling``: the first T seconds of the big case, T chosen for 1e3 … 1e6 detections;
+  tracking time (features + windows) against detections, and its log-log slope.
+- ``shift``: a medium ``stopgo`` case (10 min, 1.64 km): the grid moved by half a window;
+  the share of detections assigned differently (:func:`flowtrack.windows.assignment_changes`)
+  between the two grids and against one window over everything.
+
+Cases are simulated into ``--data`` (default /tmp/flowtrack-bench) when absent, never into
+the repository. Prints tables and writes ``benchmarks/results/bench_windows.json``.
+Measures, never asserts.
+
+Usage::
+
+    PYTHONPATH=src nice python benchmarks/bench_windows.py            # all (~15 min)
+    PYTHONPATH=src nice python benchmarks/bench_windows.py --only hour --jobs 1 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _results import RESULTS_DIR, write_json
+
+ROAD = {"length_m": 1640.0, "n_lanes": 2}
+CASES = {
+    "paper-1h": {"scenario": "free", "duration_s": 3600.0, "demand": 2000.0},
+    "paper-1m": {"scenario": "free", "duration_s": 4600.0, "demand": 2000.0},
+    "stopgo-10min": {"scenario": "stopgo", "duration_s": 600.0, "demand": None},
+}
+SIZES = (1e3, 1e4, 1e5, 1e6)
+
+
+def ensure_case(data: Path, name: str) -> Path:
+    """The case folder, simulated (seed 0) and written when absent."""
+    folder = data / name
+    if (folder / "detections.csv").exists():
+        return folder
+    from flowtrack.simulate import simulate
+
+    spec = CASES[name]
+    traffic = {"demand_veh_h_lane": spec["demand"]} if spec["demand"] else {}
+    sim = simulate(
+        scenario=spec["scenario"],
+        duration_s=spec["duration_s"],
+        road=ROAD,
+        traffic=traffic,
+        seed=0,
+    )
+    sim.write(folder)
+    return folder
+
+
+def _peak_mib() -> float:
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    worker = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return (own + worker) / 1024.0
+
+
+def run_end_to_end(folder: str, jobs: int, out: str) -> dict:
+    """Read, track, write; per-stage wall times (s) and peak memory (MiB)."""
+    from flowtrack import io
+    from flowtrack.windows import WindowedFlowTracker
+
+    start = time.perf_counter()
+    sensors = io.read_sensors(Path(folder) / "sensors.csv")
+    detections = io.read_detections(Path(folder) / "detections.csv", sensors)
+    read = time.perf_counter()
+    tracker = WindowedFlowTracker(n_jobs=jobs).fit(detections, sensors)
+    fitted = time.perf_counter()
+    io.write_result(out, tracker.result_)
+    written = time.perf_counter()
+    w = tracker.windows_
+    solved = w[w["free"] > 0]
+    return {
+        "case": Path(folder).name,
+        "jobs": jobs,
+        "detections": len(detections),
+        "windows": len(w),
+        "read_s": read - start,
+        **{f"{k}_s": v for k, v in tracker.timings_.items() if k != "total"},
+        "write_s": written - fitted,
+        "total_s": written - start,
+        "window_build_s": _stats(solved["build_s"]),
+        "window_solve_s": _stats(solved["solve_s"]),
+        "window_free": _stats(solved["free"]),
+        "window_edges": _stats(solved["edges"]),
+        "mean_passes": float(solved["passes"].mean()),
+        "windows_by_worker": int(w["process"].sum()),
+        "tracks": tracker.n_tracks_,
+        "peak_rss_mib": _peak_mib(),
+    }
+
+
+def _stats(values) -> dict:
+    v = np.asarray(values, dtype=float)
+    if v.size == 0:
+        return {}
+    return {
+        "mean": float(v.mean()),
+        "p95": float(np.percentile(v, 95)),
+        "max": float(v.max()),
+        "sum": float(v.sum()),
+    }
+
+
+def run_scaling(folder: str, size: float) -> dict:
+    """Track the first detections of the case up to about ``size`` of them."""
+    from flowtrack import io
+    from flowtrack.windows import WindowedFlowTracker
+
+    sensors = io.read_sensors(Path(folder) / "sensors.csv")
+    detections = io.read_detections(Path(folder) / "detections.csv", sensors)
+    detections = detections.sort_values("t_on", kind="stable").iloc[: int(size)]
+    tracker = WindowedFlowTracker().fit(detections, sensors)
+    t = tracker.timings_
+    return {
+        "detections": len(detections),
+        "span_s": float(detections["t_on"].max() - detections["t_on"].min()),
+        "windows": len(tracker.windows_),
+        "track_s": t["features"] + t["windows"],
+        "build_s": t["build"],
+        "solve_s": t["solve"],
+        "peak_rss_mib": _peak_mib(),
+    }
+
+
+def run_shift(folder: str) -> dict:
+    """Two grids half a window apart, and one window over everything."""
+    from flowtrack import io
+    from flowtrack.windows import WINDOW_S, WindowedFlowTracker, assignment_changes
+
+    sensors = io.read_sensors(Path(folder) / "sensors.csv")
+    detections = io.read_detections(Path(folder) / "detections.csv", sensors)
+    t = detections["t_on"].to_numpy()
+    base = WindowedFlowTracker().fit(detections, sensors)
+    shifted = WindowedFlowTracker(origin_s=float(t.min()) + WINDOW_S / 2).fit(detections, sensors)
+    whole = WindowedFlowTracker(window_s=1e7).fit(detections, sensors)
+    return {
+        "case": Path(folder).name,
+        "detections": len(detections),
+        "windows": len(base.windows_),
+        "shift_changed": assignment_changes(base.labels_, shifted.labels_, t),
+        "base_vs_global": assignment_changes(base.labels_, whole.labels_, t),
+        "shifted_vs_global": assignment_changes(shifted.labels_, whole.labels_, t),
+        "windowed_s": base.timings_["features"] + base.timings_["windows"],
+        "global_s": whole.timings_["features"] + whole.timings_["windows"],
+    }
+
+
+def _child(kind: str, *args) -> dict:
+    cmd = [sys.executable, __file__, "--one", kind, *map(str, args)]
+    done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"{kind} {args} failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--data", type=Path, default=Path("/tmp/flowtrack-bench"))
+    parser.add_argument("--only", nargs="*", default=["hour", "scaling", "shift"])
+    parser.add_argument("--jobs", type=int, nargs="*", default=[1, 2])
+    parser.add_argument("--big", action="store_true", help="also the 1.0 M-detection case")
+    parser.add_argument("--repeat", type=int, default=2, help="end-to-end runs per setting")
+    parser.add_argument("--one", nargs="+", help=argparse.SUPPRESS)
+    parser.add_argument("-o", "--output", type=Path, default=RESULTS_DIR / "bench_windows.json")
+    args = parser.parse_args(argv)
+    if args.one:
+        kind, *rest = args.one
+        if kind == "hour":
+            row = run_end_to_end(rest[0], int(rest[1]), rest[2])
+        elif kind == "scaling":
+            row = run_scaling(rest[0], float(rest[1]))
+        else:
+            row = run_shift(rest[0])
+        print(json.dumps(row))
+        return 0
+
+    payload: dict = {
+        "benchmark": "bench_windows",
+        "command": "PYTHONPATH=src nice python benchmarks/bench_windows.py " + " ".join(argv or []),
+        "machine": {
+            "python": platform.python_version(),
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(),
+            "load_average_1_5_15": list(os.getloadavg()),
+        },
+    }
+    if "hour" in args.only:
+        rows = []
+        names = ["paper-1h", "paper-1m"] if args.big else ["paper-1h"]
+        for name in names:
+            folder = ensure_case(args.data, name)
+            for jobs in args.jobs:
+                for _ in range(args.repeat):
+                    out = args.data / f"result-{name}-{jobs}"
+                    row = _child("hour", folder, jobs, out)
+                    row["load_average_1"] = os.getloadavg()[0]
+                    rows.append(row)
+                    print(
+                        f"{name:>9} jobs {jobs}: {row['detections']:>8} det  read "
+                        f"{row['read_s']:5.2f}  features {row['features_s']:5.2f}  windows "
+                        f"{row['windows_s']:6.2f} (build {row['build_s']:6.2f} solve "
+                        f"{row['solve_s']:6.2f})  result {row['result_s']:5.2f}  write "
+                        f"{row['write_s']:5.2f}  total {row['total_s']:6.2f} s  peak "
+                        f"{row['peak_rss_mib']:6.0f} MiB",
+                        flush=True,
+                    )
+        payload["end_to_end"] = rows
+    if "scaling" in args.only:
+        folder = ensure_case(args.data, "paper-1m")
+        rows = [_child("scaling", folder, size) for size in SIZES]
+        for row in rows:
+            print(
+                f"scaling {row['detections']:>8} det ({row['span_s']:7.1f} s, "
+                f"{row['windows']:3d} windows): track {row['track_s']:7.2f} s  build "
+                f"{row['build_s']:6.2f}  solve {row['solve_s']:6.2f}  peak "
+                f"{row['peak_rss_mib']:6.0f} MiB",
+                flush=True,
+            )
+        n = np.array([r["detections"] for r in rows], dtype=float)
+        fit = n >= 1e4
+        slope = {
+            k: float(
+                np.polyfit(
+                    np.log(n[fit]), np.log([r[k] for r in rows if r["detections"] >= 1e4]), 1
+                )[0]
+            )
+            for k in ("track_s", "build_s", "solve_s")
+        }
+        print(f"log-log slope (>= 1e4 detections): {slope}")
+        payload["scaling"] = {"rows": rows, "slope_from_1e4": slope}
+    if "shift" in args.only:
+        row = _child("shift", ensure_case(args.data, "stopgo-10min"))
+        print(
+            f"grid shift on {row['case']} ({row['detections']} det, {row['windows']} windows): "
+            f"{100 * row['shift_changed']:.3f} % changed; vs one window over all: "
+            f"{100 * row['base_vs_global']:.3f} % / {100 * row['shifted_vs_global']:.3f} %",
+            flush=True,
+        )
+        payload["shift"] = row
+    write_json(args.output, payload)
+    print(f"wrote {args.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
