@@ -164,20 +164,31 @@ def travel_time_bounds(model: LinkModel, dx_m: np.ndarray) -> tuple[np.ndarray, 
 
 
 def time_loglik(
-    model: LinkModel, dt_s: np.ndarray, mean_s: np.ndarray, var_s2: np.ndarray
+    model: LinkModel,
+    dt_s: np.ndarray,
+    mean_s: np.ndarray,
+    var_s2: np.ndarray,
+    n_timing: int = 2,
 ) -> np.ndarray:
     """log density (1/s) of an observed time difference given a predicted mean and variance.
 
-    ``var_s2`` is the motion part; both detections' timing noise is added here.
+    ``var_s2`` is the motion part (s²); the timing noise ``σ_t²`` of ``n_timing`` detections
+    is added here: 2 when the source is a detection (both ends' clocks), 1 when the source is
+    a Kalman state, whose covariance already holds its own detections' timing noise.
     """
-    var = np.asarray(var_s2, dtype=float) + 2.0 * model.sigma_time_s**2
+    var = np.asarray(var_s2, dtype=float) + n_timing * model.sigma_time_s**2
     z2 = (np.asarray(dt_s, dtype=float) - mean_s) ** 2 / var
     return -0.5 * (z2 + np.log(var) + _LOG_2PI)
 
 
 def _gaussian_ratio(x, mean, var_near, var_any) -> np.ndarray:
+    """log N(x; mean, var_near) / N(x; mean, var_any); 0 where ``var_near`` is infinite (no
+    prediction: the term carries no evidence either way)."""
     d2 = (x - mean) ** 2
-    return 0.5 * (np.log(var_any / var_near) - d2 / var_near + d2 / var_any)
+    known = np.isfinite(var_near)
+    var_near = np.where(known, var_near, 1.0)
+    var_any = np.where(known, var_any, 1.0)
+    return np.where(known, 0.5 * (np.log(var_any / var_near) - d2 / var_near + d2 / var_any), 0.0)
 
 
 def occupancy_loglik(
@@ -189,7 +200,8 @@ def occupancy_loglik(
     """Signature term of the occupancy duration (log ratio, same vehicle vs any vehicle).
 
     The variance adds the model's intrinsic spread, the prediction's own variance and the
-    quantisation of the target's two time stamps, ``2 σ_t² / occupancy²`` in log units.
+    quantisation of the target's two time stamps, ``2 σ_t² / occupancy²`` in log units. An
+    infinite ``predicted_var`` (nothing known about the source's occupancy) scores 0.
     """
     occ = np.asarray(occupancy_s, dtype=float)
     quant = 2.0 * model.sigma_time_s**2 / occ**2
@@ -208,7 +220,8 @@ def strength_loglik(
     """Signature term of the field strength (log ratio, same vehicle vs any vehicle).
 
     ``same_line`` says whether the prediction comes from the same lane line as the target
-    (tighter) or from the other line of the lane.
+    (tighter) or from the other line of the lane. An infinite ``predicted_var`` (no strength
+    known for the source) scores 0.
     """
     spread = np.where(same_line, model.sigma_log_strength_same, model.sigma_log_strength_other)
     var = spread**2 + predicted_var
@@ -248,6 +261,36 @@ def false_side_probability(model: LinkModel, side: np.ndarray) -> np.ndarray:
     return np.where(np.asarray(side) == 0, model.p_side_unknown, 0.5 * (1 - model.p_side_unknown))
 
 
+def lane_transition(model: LinkModel, source_lane_prob: np.ndarray, dx_m: np.ndarray):
+    """Lane distribution (n, n_lanes) after a hop of ``dx_m`` metres from ``source_lane_prob``.
+
+    A vehicle changes lane with :func:`lane_change_probability`: from an inner lane to either
+    neighbour alike, from an edge lane to its only neighbour; on a one-lane road never. The
+    total probability is kept.
+    """
+    prob = np.asarray(source_lane_prob, dtype=float)
+    n_lanes = prob.shape[1]
+    if n_lanes < 2:
+        return prob.copy()
+    q = lane_change_probability(model, dx_m)[:, None]
+    to_left = np.full(n_lanes, 0.5)
+    to_left[0], to_left[-1] = 1.0, 0.0
+    to_right = 1.0 - to_left
+    moved = prob * (1.0 - q)
+    moved[:, 1:] += q * to_left[:-1] * prob[:, :-1]
+    moved[:, :-1] += q * to_right[1:] * prob[:, 1:]
+    return moved
+
+
+def _lane_joint(model: LinkModel, source_lane_prob, line, side, dx_m):
+    """The lane distribution moved over the hop and its product with the side reading's
+    likelihood, P(lane at the target, reading | source); both (n, n_lanes)."""
+    moved = lane_transition(model, source_lane_prob, dx_m)
+    lanes = np.arange(moved.shape[1])[None, :]
+    reading = side_probability(model, lanes, np.asarray(line)[:, None], np.asarray(side)[:, None])
+    return moved, moved * reading
+
+
 def lane_loglik(
     model: LinkModel,
     source_lane_prob: np.ndarray,
@@ -274,21 +317,28 @@ def lane_loglik(
     lane : array (n,) of int32
         The maximising lane at the target.
     """
-    prob = np.asarray(source_lane_prob, dtype=float)
-    n, n_lanes = prob.shape
-    q = lane_change_probability(model, dx_m)[:, None]
-    moved = prob * (1.0 - q)
-    if n_lanes > 1:
-        moved[:, 1:] += 0.5 * q * prob[:, :-1]
-        moved[:, :-1] += 0.5 * q * prob[:, 1:]
-    lanes = np.arange(n_lanes)[None, :]
-    reading = side_probability(model, lanes, np.asarray(line)[:, None], np.asarray(side)[:, None])
-    joint = moved * reading
+    _, joint = _lane_joint(model, source_lane_prob, line, side, dx_m)
     best = np.argmax(joint, axis=1)
-    value = joint[np.arange(n), best]
+    value = joint[np.arange(joint.shape[0]), best]
     with np.errstate(divide="ignore"):
         loglik = np.log(value) - np.log(false_side_probability(model, side))
     return loglik, best.astype(np.int32)
+
+
+def lane_posterior(
+    model: LinkModel,
+    source_lane_prob: np.ndarray,
+    line: np.ndarray,
+    side: np.ndarray,
+    dx_m: np.ndarray,
+) -> np.ndarray:
+    """Lane distribution (n, n_lanes) at the target once its detection is linked: the
+    source's distribution moved over the hop (:func:`lane_transition`) times the side
+    reading's likelihood, normalised. A tracker that follows a vehicle keeps this."""
+    moved, joint = _lane_joint(model, source_lane_prob, line, side, dx_m)
+    total = joint.sum(axis=1, keepdims=True)
+    # A reading impossible in every lane (p_far_line = 0 and a far line) says nothing.
+    return np.where(total > 0, joint / np.where(total > 0, total, 1.0), moved)
 
 
 def detection_lane_prob(model: LinkModel, layout: Layout, line: np.ndarray, side: np.ndarray):
@@ -325,14 +375,16 @@ def link_loglik(
     same_line,
     occupancy_var=0.0,
     strength_var=0.0,
+    n_timing=2,
 ) -> pd.DataFrame:
     """Full link score, term by term, for ``n`` candidate links (all arguments length ``n``).
 
     Returns a frame with columns ``time``, ``lane``, ``occupancy``, ``strength``, ``detect``,
     ``total`` (log-likelihood ratios, nats) and ``target_lane`` (int). ``total`` includes
-    ``-log λ_f``; the trackers use ``cost = -total``.
+    ``-log λ_f``; the trackers use ``cost = -total``. ``n_timing`` is passed to
+    :func:`time_loglik` (2 for a detection source, 1 for a Kalman-state source).
     """
-    time = time_loglik(model, dt_s, mean_s, var_s2)
+    time = time_loglik(model, dt_s, mean_s, var_s2, n_timing)
     lane, target_lane = lane_loglik(model, source_lane_prob, line, side, dx_m)
     occ = occupancy_loglik(model, occupancy_s, predicted_log_occupancy, occupancy_var)
     strength = strength_loglik(model, log_strength, predicted_log_strength, same_line, strength_var)

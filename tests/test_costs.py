@@ -1,0 +1,81 @@
+"""The shared link likelihood: lane moves, lane posterior, uninformative signatures, timing
+noise, and parameter estimation from truth."""
+
+import numpy as np
+import pytest
+from roadcase import make_case
+
+from flowtrack import costs, features, layout
+
+MODEL = costs.LinkModel()
+
+
+@pytest.mark.parametrize("n_lanes", [1, 2, 3])
+def test_lane_transition_keeps_probability_and_moves_to_neighbours(n_lanes):
+    prob = np.eye(n_lanes)
+    moved = costs.lane_transition(MODEL, prob, np.full(n_lanes, 1000.0))
+    np.testing.assert_allclose(moved.sum(axis=1), 1.0)
+    q = costs.lane_change_probability(MODEL, 1000.0)
+    np.testing.assert_allclose(np.diag(moved), 1.0 - q if n_lanes > 1 else 1.0)
+    if n_lanes == 3:
+        np.testing.assert_allclose(moved[1], [q / 2, 1 - q, q / 2])
+        np.testing.assert_allclose(moved[0], [1 - q, q, 0.0])
+
+
+def test_lane_posterior_follows_the_side_reading():
+    # A vehicle unsure of its lane, seen by the centre line of two lanes.
+    prior = np.array([[0.5, 0.5], [0.5, 0.5], [0.5, 0.5]])
+    post = costs.lane_posterior(
+        MODEL, prior, np.array([1, 1, 1]), np.array([1, -1, 0]), np.zeros(3)
+    )
+    np.testing.assert_allclose(post.sum(axis=1), 1.0)
+    assert post[0, 1] > 0.9  # side +1 on line 1: lane 1
+    assert post[1, 0] > 0.9  # side -1 on line 1: lane 0
+    np.testing.assert_allclose(post[2], [0.5, 0.5])  # side unknown: no evidence
+    # The lane the score picks is the posterior's mode.
+    _, best = costs.lane_loglik(MODEL, prior[:2], np.array([1, 1]), np.array([1, -1]), np.zeros(2))
+    assert list(best) == [1, 0]
+
+
+def test_infinite_predicted_variance_carries_no_signature_evidence():
+    occ = costs.occupancy_loglik(MODEL, np.array([0.3, 0.3]), np.log([0.3, 3.0]), np.inf)
+    strength = costs.strength_loglik(
+        MODEL, np.log([3000.0, 3000.0]), np.log([3000.0, 30.0]), np.array([True, False]), np.inf
+    )
+    np.testing.assert_array_equal(occ, 0.0)
+    np.testing.assert_array_equal(strength, 0.0)
+    # A finite prediction still rewards a match and punishes a clash.
+    occ = costs.occupancy_loglik(MODEL, np.array([0.3, 0.3]), np.log([0.3, 3.0]), 0.0)
+    assert occ[0] > 0 > occ[1]
+
+
+def test_time_term_counts_the_timing_noise_of_the_given_detections():
+    one = costs.time_loglik(MODEL, 0.0, 0.0, 0.0, n_timing=1)
+    two = costs.time_loglik(MODEL, 0.0, 0.0, 0.0)
+    sigma = MODEL.sigma_time_s
+    assert one == pytest.approx(-0.5 * np.log(2 * np.pi * sigma**2))
+    assert two == pytest.approx(-0.5 * np.log(2 * np.pi * 2 * sigma**2))
+
+
+def test_fit_on_truth_recovers_the_generating_fault_rates():
+    case = make_case(
+        n_lanes=2,
+        n_cross_sections=60,
+        vehicles_per_lane=150,
+        p_miss=0.04,
+        false_per_sensor_h=20.0,
+        p_side_error=0.06,
+        sigma_time_s=0.02,
+        seed=3,
+    )
+    geo = layout.Layout.from_frame(case.sensors)
+    feats = features.detection_features(case.detections, geo)
+    fitted = costs.fit_link_model(feats, geo, case.vehicle)
+    assert fitted.p_miss == pytest.approx(0.04, rel=0.15)
+    assert fitted.false_per_sensor_h == pytest.approx(20.0, rel=0.15)
+    assert fitted.p_side_error == pytest.approx(0.06, rel=0.15)
+    assert fitted.sigma_time_s == pytest.approx(0.02, rel=0.1)
+    # Per-event strength noise of 10 % (log-normal) on each detection of a vehicle.
+    assert fitted.sigma_log_strength_same == pytest.approx(0.1, rel=0.15)
+    # Fitting on nothing keeps the base model.
+    assert costs.fit_link_model(feats.iloc[:0], geo, case.vehicle[:0]) == MODEL
