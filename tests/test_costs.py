@@ -1,6 +1,8 @@
 """The shared link likelihood: lane moves, lane posterior, uninformative signatures, timing
 noise, and parameter estimation from truth."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from roadcase import make_case
@@ -50,11 +52,27 @@ def test_infinite_predicted_variance_carries_no_signature_evidence():
 
 
 def test_time_term_counts_the_timing_noise_of_the_given_detections():
-    one = costs.time_loglik(MODEL, 0.0, 0.0, 0.0, n_timing=1)
-    two = costs.time_loglik(MODEL, 0.0, 0.0, 0.0)
+    gaussian = replace(MODEL, p_time_outlier=0.0, p_travel_broad=0.0)
+    one = costs.time_loglik(gaussian, 0.0, 0.0, 0.0, n_timing=1)
+    two = costs.time_loglik(gaussian, 0.0, 0.0, 0.0)
     sigma = MODEL.sigma_time_s
     assert one == pytest.approx(-0.5 * np.log(2 * np.pi * sigma**2))
     assert two == pytest.approx(-0.5 * np.log(2 * np.pi * 2 * sigma**2))
+
+
+def test_outliers_bound_the_penalty_of_a_far_detection():
+    far = np.array([0.0, 0.1, 0.3])  # s, against a prediction of 0 +- 35 ms
+    robust = costs.time_loglik(MODEL, far, 0.0, 0.0)
+    gaussian = costs.time_loglik(
+        replace(MODEL, p_time_outlier=0.0, p_travel_broad=0.0), far, 0.0, 0.0
+    )
+    # At the prediction only the core's weight (1 - p_time_outlier - p_travel_broad) differs.
+    assert robust[0] == pytest.approx(gaussian[0], abs=0.07)
+    assert gaussian[2] < -30 and robust[2] > -8
+    assert np.all(np.diff(robust) < 0)
+    # Signature terms: never below log p_signature_outlier.
+    clash = costs.strength_loglik(MODEL, np.log([30.0]), np.log([3000.0]), np.array([True]))
+    assert clash[0] == pytest.approx(np.log(MODEL.p_signature_outlier), abs=1e-3)
 
 
 def test_fit_on_truth_recovers_the_generating_fault_rates():

@@ -71,7 +71,9 @@ def test_process_noise_composes_over_irregular_steps(name, dt1, dt2, q):
     F2, Q2 = model(dt2, q)
     F12, Q12 = model(dt1 + dt2, q)
     np.testing.assert_allclose(F2 @ F1, F12, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(F2 @ Q1 @ F2.T + Q2, Q12, rtol=1e-9, atol=1e-9 * np.abs(Q12).max())
+    np.testing.assert_allclose(
+        F2 @ Q1 @ F2.T + Q2, Q12, rtol=1e-9, atol=1e-9 * np.abs(Q12).max() + 1e-300
+    )
 
 
 def test_white_noise_intensity_matches_one_step_spread():

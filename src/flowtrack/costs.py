@@ -15,15 +15,20 @@ detection, in natural-log units:
 
 - :math:`\ell_\text{time}`: the target's entry time against the predicted arrival,
   :math:`\log \mathcal N(\Delta t;\ \mu,\ \sigma^2_\text{motion} + 2\sigma_t^2)`, the
-  :math:`2\sigma_t^2` being the clock offset and sampling quantisation of both detections.
+  :math:`2\sigma_t^2` being the clock offset and sampling quantisation of both detections,
+  mixed with a broad component of weight ``p_time_outlier`` (NTP outliers) and, on hops
+  slow enough for a stop, a log-normal travel time of weight ``p_travel_broad`` (queues).
 - :math:`\ell_\text{lane}`: the source's lane distribution moved over the hop by the
   lane-change rate, times the probability of the target's ``side`` reading given the lane
   it puts the vehicle in, over the chance of that reading from a false event. The best lane
-  is returned with the score, so a tracker knows the lane at the target.
+  is returned with the score, so a tracker knows the lane at the target. A line one lane
+  further sees a vehicle with a probability logistic in its strength (heavy vehicles).
 - :math:`\ell_\text{occupancy}`, :math:`\ell_\text{strength}`: log occupancy duration and
   log field strength against their predictions, as a ratio of a narrow Gaussian (the same
   vehicle) to a broad one of the same centre (any vehicle); positive when the signature
-  matches, negative when it clashes.
+  matches, negative when it clashes, but never below ``log p_signature_outlier``: the same
+  vehicle's signature is an outlier that often (a lane change moving it over a sensor, a
+  merged event).
 - :math:`\ell_\text{detect} = \log(1 - p_l) + k \log p_l` for a target reached after
   missing :math:`k` sensors, :math:`p_l` the paper's miss probability.
 - :math:`\lambda_f`: false events per sensor per second, the time density of the alternative.
@@ -65,9 +70,15 @@ class LinkModel:
     p_side_unknown : float
         Probability that ``side`` is 0 (unknown). Default 0.01.
     p_far_line : float
-        Probability that a vehicle is detected by a line not bounding its lane (a heavy
-        vehicle seen from the next lane, a vehicle over a line while changing lanes).
-        Default 0.02.
+        Probability that a vehicle of the reference strength passing a sensor one lane
+        further than the lines bounding its lane is detected by it (a heavy vehicle seen
+        from the next lane). Default 0.005 (sensing.md: cars ≈ 0, heavy vehicles 5–50 %).
+    far_line_strength_slope : float
+        Growth of the log-odds of such a far detection per unit of the vehicle's log
+        strength on its own lines above ``reference_log_strength``. Default 3 (a GUESS: heavy
+        vehicles' fields are 3–4× a car's and they are seen from afar 10–100× as often).
+    reference_log_strength : float
+        The typical vehicle's log strength (log nT) on its own lines. Default log 3000 nT.
     lane_changes_per_km : float
         Lane changes per vehicle-kilometre. Default 0.4 (0.3–0.5).
     sigma_time_s : float
@@ -98,6 +109,26 @@ class LinkModel:
     p_break : float
         Probability that a track starts or ends away from the road's ends and the window's
         edges (a vehicle lost for longer than the skip limit). Default 1e-3.
+    p_time_outlier : float
+        Share of detections whose time is off by far more than ``sigma_time_s`` (a sensor's
+        clock after an outlying NTP poll). Default 0.01 (sensing.md: 1 % of polls).
+    sigma_time_outlier_s : float
+        Spread of those timing errors, seconds. Default 0.12 (outliers of 50–200 ms).
+    p_travel_broad : float
+        Probability that a hop's travel time departs from the motion prediction by a
+        factor (the vehicle stops in a queue, or starts again) on a hop slow enough for a
+        stop (see ``brake_mps2``). Default 0.05 (a GUESS; :func:`fit_link_model` estimates
+        it).
+    sigma_log_travel_broad : float
+        Spread of the log travel time in that case. Default 1.0 (a factor e).
+    brake_mps2 : float
+        Deceleration, m/s², that decides which hops may hold a stop: a vehicle predicted at
+        ``v = dx / τ`` can stop within ``dx`` only if ``v² ≤ 2 · brake · dx`` (at the default
+        3 m/s², below 9.5 m/s on a 15 m hop).
+    p_signature_outlier : float
+        Share of detections whose occupancy or strength departs from the vehicle's usual
+        one far more than the spreads above say. Default 0.03 (a GUESS: lane changes,
+        merged and split events).
     v_min_mps, v_max_mps : float
         Feasible speeds, m/s (0.3–45): links implying other speeds are not considered.
     """
@@ -106,7 +137,9 @@ class LinkModel:
     false_per_sensor_h: float = 1.0
     p_side_error: float = 0.05
     p_side_unknown: float = 0.01
-    p_far_line: float = 0.02
+    p_far_line: float = 0.005
+    far_line_strength_slope: float = 3.0
+    reference_log_strength: float = float(np.log(3000.0))
     lane_changes_per_km: float = 0.4
     sigma_time_s: float = 0.025
     speed_cv: float = 0.15
@@ -118,6 +151,12 @@ class LinkModel:
     effective_length_m: float = EFFECTIVE_LENGTH_M
     flow_veh_per_h_lane: float = 1500.0
     p_break: float = 1e-3
+    p_time_outlier: float = 0.01
+    sigma_time_outlier_s: float = 0.12
+    p_travel_broad: float = 0.05
+    sigma_log_travel_broad: float = 1.0
+    brake_mps2: float = 3.0
+    p_signature_outlier: float = 0.03
     v_min_mps: float = 0.3
     v_max_mps: float = 45.0
 
@@ -163,32 +202,81 @@ def travel_time_bounds(model: LinkModel, dx_m: np.ndarray) -> tuple[np.ndarray, 
 # --------------------------------------------------------------------------- score terms
 
 
+def _log_normal_pdf(z2, var):
+    return -0.5 * (z2 + np.log(var) + _LOG_2PI)
+
+
 def time_loglik(
     model: LinkModel,
     dt_s: np.ndarray,
     mean_s: np.ndarray,
     var_s2: np.ndarray,
     n_timing: int = 2,
+    dx_m: np.ndarray | None = None,
 ) -> np.ndarray:
     """log density (1/s) of an observed time difference given a predicted mean and variance.
 
     ``var_s2`` is the motion part (s²); the timing noise ``σ_t²`` of ``n_timing`` detections
     is added here: 2 when the source is a detection (both ends' clocks), 1 when the source is
     a Kalman state, whose covariance already holds its own detections' timing noise.
+
+    The density is a mixture: the Gaussian; with probability ``p_time_outlier`` the same with
+    ``sigma_time_outlier_s²`` more variance (a clock outlier); and, when the hop length
+    ``dx_m`` (m) is given and the predicted speed ``dx / mean`` would let the vehicle stop
+    within it (``v² ≤ 2 · brake_mps2 · dx``), with probability ``p_travel_broad`` a log-normal
+    travel time around the prediction of log spread ``sigma_log_travel_broad`` (a stop or a
+    restart; only for positive ``dt_s``). The last two bound the penalty of an early or late
+    detection.
     """
+    dt = np.asarray(dt_s, dtype=float)
+    mean = np.asarray(mean_s, dtype=float)
     var = np.asarray(var_s2, dtype=float) + n_timing * model.sigma_time_s**2
-    z2 = (np.asarray(dt_s, dtype=float) - mean_s) ** 2 / var
-    return -0.5 * (z2 + np.log(var) + _LOG_2PI)
+    d2 = (dt - mean) ** 2
+    terms = [
+        np.log1p(-model.p_time_outlier - model.p_travel_broad) + _log_normal_pdf(d2 / var, var)
+    ]
+    if model.p_time_outlier > 0:
+        wide = var + model.sigma_time_outlier_s**2
+        terms.append(np.log(model.p_time_outlier) + _log_normal_pdf(d2 / wide, wide))
+    if model.p_travel_broad > 0 and dx_m is not None:
+        hop = (dt > 0) & stop_possible(model, dx_m, mean)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            log_dt = np.log(np.where(hop, dt, 1.0))
+            ratio2 = (log_dt - np.log(np.where(hop, mean, 1.0))) ** 2
+        sb2 = model.sigma_log_travel_broad**2
+        broad = np.log(model.p_travel_broad) + _log_normal_pdf(ratio2 / sb2, sb2) - log_dt
+        terms.append(np.where(hop, broad, -np.inf))
+    return np.logaddexp.reduce(np.broadcast_arrays(*terms), axis=0)
 
 
-def _gaussian_ratio(x, mean, var_near, var_any) -> np.ndarray:
-    """log N(x; mean, var_near) / N(x; mean, var_any); 0 where ``var_near`` is infinite (no
-    prediction: the term carries no evidence either way)."""
+def stop_possible(model: LinkModel, dx_m, mean_s) -> np.ndarray:
+    """Whether a vehicle predicted to cover ``dx_m`` metres in ``mean_s`` seconds could stop
+    on the way: ``(dx / mean)² ≤ 2 · brake_mps2 · dx``, i.e. ``mean² ≥ dx / (2 brake)``."""
+    dx = np.asarray(dx_m, dtype=float)
+    mean = np.asarray(mean_s, dtype=float)
+    return (dx > 1.0) & (mean > 0) & (mean * mean * 2.0 * model.brake_mps2 >= dx)
+
+
+def broad_travel_window(model: LinkModel, mean_s: np.ndarray, n_sigmas: float):
+    """Travel times (s) within ``n_sigmas`` of the broad log-normal component of
+    :func:`time_loglik` around predictions ``mean_s``: ``mean · exp(± n σ)``."""
+    factor = np.exp(n_sigmas * model.sigma_log_travel_broad)
+    mean = np.asarray(mean_s, dtype=float)
+    return mean / factor, mean * factor
+
+
+def _gaussian_ratio(x, mean, var_near, var_any, p_outlier: float = 0.0) -> np.ndarray:
+    """log of ``(1 − p) N(x; mean, var_near) + p N(x; mean, var_any)`` over
+    ``N(x; mean, var_any)``; 0 where ``var_near`` is infinite (no prediction: the term carries
+    no evidence either way). The ``p_outlier`` share floors it at ``log p_outlier``."""
     d2 = (x - mean) ** 2
     known = np.isfinite(var_near)
     var_near = np.where(known, var_near, 1.0)
     var_any = np.where(known, var_any, 1.0)
-    return np.where(known, 0.5 * (np.log(var_any / var_near) - d2 / var_near + d2 / var_any), 0.0)
+    ratio = 0.5 * (np.log(var_any / var_near) - d2 / var_near + d2 / var_any)
+    if p_outlier > 0:
+        ratio = np.logaddexp(np.log1p(-p_outlier) + ratio, np.log(p_outlier))
+    return np.where(known, ratio, 0.0)
 
 
 def occupancy_loglik(
@@ -207,7 +295,13 @@ def occupancy_loglik(
     quant = 2.0 * model.sigma_time_s**2 / occ**2
     var = model.sigma_log_occupancy**2 + predicted_var + quant
     var_any = model.sigma_log_occupancy_any**2 + quant
-    return _gaussian_ratio(np.log(occ), predicted_log_occupancy, var, np.maximum(var_any, var))
+    return _gaussian_ratio(
+        np.log(occ),
+        predicted_log_occupancy,
+        var,
+        np.maximum(var_any, var),
+        model.p_signature_outlier,
+    )
 
 
 def strength_loglik(
@@ -226,7 +320,13 @@ def strength_loglik(
     spread = np.where(same_line, model.sigma_log_strength_same, model.sigma_log_strength_other)
     var = spread**2 + predicted_var
     var_any = np.maximum(model.sigma_log_strength_any**2, var)
-    return _gaussian_ratio(np.asarray(log_strength, float), predicted_log_strength, var, var_any)
+    return _gaussian_ratio(
+        np.asarray(log_strength, float),
+        predicted_log_strength,
+        var,
+        var_any,
+        model.p_signature_outlier,
+    )
 
 
 def lane_change_probability(model: LinkModel, dx_m: np.ndarray) -> np.ndarray:
@@ -235,13 +335,28 @@ def lane_change_probability(model: LinkModel, dx_m: np.ndarray) -> np.ndarray:
     return -np.expm1(-rate * np.maximum(np.asarray(dx_m, dtype=float), 0.0))
 
 
+def far_line_probability(model: LinkModel, source_log_strength=None) -> np.ndarray:
+    """Probability that a vehicle is detected by a line one lane further than its own.
+
+    Logistic in the vehicle's log strength on its own lines (``source_log_strength``, log nT;
+    ``None`` gives the reference vehicle's ``p_far_line``): strong (heavy) vehicles are seen
+    from the next lane, cars hardly ever.
+    """
+    if source_log_strength is None:
+        return np.asarray(model.p_far_line)
+    logit = np.log(model.p_far_line / (1.0 - model.p_far_line))
+    excess = np.asarray(source_log_strength, dtype=float) - model.reference_log_strength
+    return 1.0 / (1.0 + np.exp(-(logit + model.far_line_strength_slope * excess)))
+
+
 def side_probability(
-    model: LinkModel, lane: np.ndarray, line: np.ndarray, side: np.ndarray
+    model: LinkModel, lane: np.ndarray, line: np.ndarray, side: np.ndarray, p_far=None
 ) -> np.ndarray:
-    """P(observed ``side`` | vehicle in ``lane``, detected by a sensor on ``line``).
+    """P(observed ``side``, detected | vehicle in ``lane``, passing a sensor on ``line``).
 
     A vehicle in lane k is expected at side +1 from line k and −1 from line k + 1; from any
-    other line it is seen only with probability ``p_far_line``, on the side facing it.
+    other line it is seen only with probability ``p_far`` (default ``p_far_line``, see
+    :func:`far_line_probability`), on the side facing it.
     """
     lane, line, side = np.asarray(lane), np.asarray(line), np.asarray(side)
     expected = np.where(line <= lane, 1, -1)
@@ -253,7 +368,8 @@ def side_probability(
         ),
     )
     bounding = (line == lane) | (line == lane + 1)
-    return p_read * np.where(bounding, 1.0, model.p_far_line)
+    far = model.p_far_line if p_far is None else p_far
+    return p_read * np.where(bounding, 1.0, far)
 
 
 def false_side_probability(model: LinkModel, side: np.ndarray) -> np.ndarray:
@@ -282,12 +398,16 @@ def lane_transition(model: LinkModel, source_lane_prob: np.ndarray, dx_m: np.nda
     return moved
 
 
-def _lane_joint(model: LinkModel, source_lane_prob, line, side, dx_m):
+def _lane_joint(model: LinkModel, source_lane_prob, line, side, dx_m, source_log_strength):
     """The lane distribution moved over the hop and its product with the side reading's
     likelihood, P(lane at the target, reading | source); both (n, n_lanes)."""
     moved = lane_transition(model, source_lane_prob, dx_m)
     lanes = np.arange(moved.shape[1])[None, :]
-    reading = side_probability(model, lanes, np.asarray(line)[:, None], np.asarray(side)[:, None])
+    p_far = far_line_probability(model, source_log_strength)
+    p_far = p_far[:, None] if p_far.ndim else p_far
+    reading = side_probability(
+        model, lanes, np.asarray(line)[:, None], np.asarray(side)[:, None], p_far
+    )
     return moved, moved * reading
 
 
@@ -297,6 +417,7 @@ def lane_loglik(
     line: np.ndarray,
     side: np.ndarray,
     dx_m: np.ndarray,
+    source_log_strength: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Lane term of a link and the lane it puts the vehicle in at the target.
 
@@ -309,6 +430,9 @@ def lane_loglik(
         The target detection's lane line and side reading.
     dx_m : array (n,)
         Hop length, metres (drives the lane-change probability).
+    source_log_strength : array (n,), optional
+        The source vehicle's log strength on its own lines (log nT), for
+        :func:`far_line_probability`; the reference vehicle's when omitted.
 
     Returns
     -------
@@ -317,7 +441,7 @@ def lane_loglik(
     lane : array (n,) of int32
         The maximising lane at the target.
     """
-    _, joint = _lane_joint(model, source_lane_prob, line, side, dx_m)
+    _, joint = _lane_joint(model, source_lane_prob, line, side, dx_m, source_log_strength)
     best = np.argmax(joint, axis=1)
     value = joint[np.arange(joint.shape[0]), best]
     with np.errstate(divide="ignore"):
@@ -331,11 +455,13 @@ def lane_posterior(
     line: np.ndarray,
     side: np.ndarray,
     dx_m: np.ndarray,
+    source_log_strength: np.ndarray | None = None,
 ) -> np.ndarray:
     """Lane distribution (n, n_lanes) at the target once its detection is linked: the
     source's distribution moved over the hop (:func:`lane_transition`) times the side
-    reading's likelihood, normalised. A tracker that follows a vehicle keeps this."""
-    moved, joint = _lane_joint(model, source_lane_prob, line, side, dx_m)
+    reading's likelihood, normalised (``source_log_strength`` as in :func:`lane_loglik`). A
+    tracker that follows a vehicle keeps this."""
+    moved, joint = _lane_joint(model, source_lane_prob, line, side, dx_m, source_log_strength)
     total = joint.sum(axis=1, keepdims=True)
     # A reading impossible in every lane (p_far_line = 0 and a far line) says nothing.
     return np.where(total > 0, joint / np.where(total > 0, total, 1.0), moved)
@@ -376,16 +502,19 @@ def link_loglik(
     occupancy_var=0.0,
     strength_var=0.0,
     n_timing=2,
+    source_log_strength=None,
 ) -> pd.DataFrame:
     """Full link score, term by term, for ``n`` candidate links (all arguments length ``n``).
 
     Returns a frame with columns ``time``, ``lane``, ``occupancy``, ``strength``, ``detect``,
     ``total`` (log-likelihood ratios, nats) and ``target_lane`` (int). ``total`` includes
     ``-log λ_f``; the trackers use ``cost = -total``. ``n_timing`` is passed to
-    :func:`time_loglik` (2 for a detection source, 1 for a Kalman-state source).
+    :func:`time_loglik` (2 for a detection source, 1 for a Kalman-state source);
+    ``source_log_strength`` (the source vehicle's log strength on its own lines, log nT) to
+    :func:`lane_loglik`.
     """
-    time = time_loglik(model, dt_s, mean_s, var_s2, n_timing)
-    lane, target_lane = lane_loglik(model, source_lane_prob, line, side, dx_m)
+    time = time_loglik(model, dt_s, mean_s, var_s2, n_timing, dx_m)
+    lane, target_lane = lane_loglik(model, source_lane_prob, line, side, dx_m, source_log_strength)
     occ = occupancy_loglik(model, occupancy_s, predicted_log_occupancy, occupancy_var)
     strength = strength_loglik(model, log_strength, predicted_log_strength, same_line, strength_var)
     detect = detect_loglik(model, n_missed)
@@ -460,6 +589,82 @@ def _track_lane(t: pd.DataFrame, n_lines: int) -> np.ndarray:
     return mode.reindex(t["track"].to_numpy()).to_numpy()
 
 
+def _lane_changes(track: np.ndarray, lane: np.ndarray, n_lanes: int, window: int = 9):
+    """Lane changes of each track (a Series by track) along its ordered lane readings.
+
+    The readings are smoothed by a centred majority over ``window`` of them, and a lane held
+    for fewer than ``window // 2`` smoothed readings is taken as noise, so that a heavy
+    vehicle's frequent far-lane sightings do not count as changes.
+    """
+    if track.size == 0 or n_lanes < 2:
+        return pd.Series(0, index=pd.unique(track))
+    votes = np.stack(
+        [
+            pd.Series((lane == k).astype(float))
+            .groupby(track)
+            .rolling(window, center=True, min_periods=1)
+            .sum()
+            .to_numpy()
+            for k in range(n_lanes)
+        ],
+        axis=1,
+    )
+    smooth = pd.Series(votes.argmax(axis=1).astype(float))
+    new_run = np.r_[
+        True, (track[1:] != track[:-1]) | (smooth.to_numpy()[1:] != smooth.to_numpy()[:-1])
+    ]
+    run = np.cumsum(new_run)
+    length = pd.Series(run).map(pd.Series(run).value_counts())
+    held = smooth.where(length.to_numpy() >= window // 2)
+    held = held.groupby(track).ffill().groupby(track).bfill().to_numpy()
+    change = np.r_[False, (track[1:] == track[:-1]) & (held[1:] != held[:-1])]
+    return pd.Series(change.astype(int)).groupby(track).sum()
+
+
+def _fit_far_line(t: pd.DataFrame, lane, near_strength: pd.Series, layout: Layout, base):
+    """``p_far_line``, ``far_line_strength_slope`` and ``reference_log_strength`` by maximum
+    likelihood: each track passes the sensors of the lines one lane beyond its own between
+    its first and last detection and is seen by some; the chance is logistic in its median
+    log strength on its own lines."""
+    from scipy.optimize import minimize
+
+    tracks_ = t.assign(track_lane=lane).groupby("track")
+    span = tracks_.agg(x0=("x_m", "min"), x1=("x_m", "max"), lane=("track_lane", "first"))
+    span["strength"] = near_strength.reindex(span.index)
+    line = t["line"].to_numpy()
+    far = (line == lane - 1) | (line == lane + 2)
+    span["seen"] = t[far].groupby("track")["sensor"].nunique().reindex(span.index).fillna(0)
+    passed = np.zeros(len(span))
+    for k in range(layout.n_lanes):
+        rows = span["lane"].to_numpy() == k
+        for j in (k - 1, k + 2):
+            if 0 <= j < layout.n_lines:
+                xs = np.sort(layout.x_m[layout.line == j])
+                lo = np.searchsorted(xs, span["x0"].to_numpy()[rows] - 0.25, side="left")
+                hi = np.searchsorted(xs, span["x1"].to_numpy()[rows] + 0.25, side="right")
+                passed[rows] += hi - lo
+    ok = (passed > 0) & span["strength"].notna().to_numpy()
+    if ok.sum() < 20:
+        return {}
+    seen = np.minimum(span["seen"].to_numpy()[ok], passed[ok])
+    n, x = passed[ok], span["strength"].to_numpy()[ok]
+    reference = float(np.median(x))
+    if seen.sum() < 5:
+        return {"reference_log_strength": reference, "p_far_line": max(seen.sum() / n.sum(), 1e-4)}
+
+    def nll(theta):
+        z = theta[0] + theta[1] * (x - reference)
+        return float(np.sum(n * np.logaddexp(0.0, z) - seen * z))
+
+    start = np.log(seen.sum() / (n.sum() - seen.sum()))
+    fit = minimize(nll, [start, base.far_line_strength_slope], bounds=[(-12, 5), (0, 15)])
+    return {
+        "reference_log_strength": reference,
+        "p_far_line": float(1.0 / (1.0 + np.exp(-fit.x[0]))),
+        "far_line_strength_slope": float(fit.x[1]),
+    }
+
+
 def fit_link_model(
     features: pd.DataFrame,
     layout: Layout,
@@ -491,8 +696,11 @@ def fit_link_model(
     tracker's result do not inflate them. A track's lane is the mode of its edge-line
     detections' lanes, so the side-error rate (inner-line detections disagreeing with it)
     also absorbs the readings taken during lane changes. ``p_miss`` compares each track's
-    sensors with those bounding its lane between its first and last detection, so a track
-    that wrongly jumps lanes raises it.
+    sensors with those bounding its lane between its first and last detection, and the
+    far-line sightings (:func:`far_line_probability`, a logistic fit) compare its detections
+    on the lines one lane further with the sensors of those lines it passed; both use only
+    the tracks that keep one lane (no change after a centred majority over five edge-line
+    readings), so that lane changes count as neither.
     """
     base = base or LinkModel()
     codes = _track_codes(track)
@@ -547,25 +755,28 @@ def fit_link_model(
         params["p_side_error"] = max(
             float(np.mean(side[inner & bounding] == -expected[inner & bounding])), 1e-3
         )
-    params["p_far_line"] = max(float(np.mean(~bounding)), 1e-4)
-
     edge = ~inner
-    steps = pd.DataFrame({"track": track_ids[edge], "lane": t["lane"].to_numpy()[edge]})
-    changes = (steps["lane"].diff().ne(0) & steps["track"].eq(steps["track"].shift())).sum()
+    changes = _lane_changes(track_ids[edge], t["lane"].to_numpy()[edge], layout.n_lanes)
     extent_km = t.groupby("track")["x_m"].agg(lambda s: s.max() - s.min()).sum() / 1000.0
     if extent_km > 1.0:
-        params["lane_changes_per_km"] = max(float(changes) / extent_km, 0.01)
+        params["lane_changes_per_km"] = max(float(changes.sum()) / extent_km, 0.01)
+    # Misses and far-lane sightings are counted on the tracks that keep one lane.
+    keeps_lane = ~pd.Series(track_ids).map(changes).fillna(0).gt(0).to_numpy()
+    near = bounding & keeps_lane
+    near_strength = pd.Series(t["log_strength"].to_numpy()[near]).groupby(track_ids[near]).median()
+    params.update(_fit_far_line(t[keeps_lane], lane[keeps_lane], near_strength, layout, base))
 
     span = (
-        t.assign(track_lane=lane)
+        t[keeps_lane]
+        .assign(track_lane=lane[keeps_lane])
         .groupby("track")
         .agg(
             x0=("x_m", "min"),
             x1=("x_m", "max"),
-            seen=("sensor", "nunique"),
             lane=("track_lane", "first"),
         )
     )
+    span["seen"] = t[near].groupby("track")["sensor"].nunique().reindex(span.index).fillna(0)
     expected_n = np.zeros(len(span))
     for k in range(layout.n_lanes):
         xs = np.sort(layout.x_m[layout.lane_sensors(k)])
