@@ -36,6 +36,7 @@ def make_case(
     false_per_sensor_h: float = 0.0,
     p_side_error: float = 0.0,
     sigma_time_s: float = 0.0,
+    p_split: float = 0.0,
     seed: int = 0,
 ) -> Case:
     """A road of ``n_lanes`` lanes (``n_lanes + 1`` lines 3.5 m apart) and its detections."""
@@ -66,15 +67,25 @@ def make_case(
                 t_on = t0 + np.interp(sx - 0.5, front, grid)
                 t_off = t0 + np.interp(sx + 1.5 + length, front, grid)
                 for i in range(sx.size):
-                    rows.append((f"L{line}-{i:03d}", t_on[i], t_off[i], strength, side, vehicle))
+                    rows.append(
+                        (f"L{line}-{i:03d}", t_on[i], t_off[i], strength, side, vehicle, length)
+                    )
             vehicle += 1
-    det = pd.DataFrame(rows, columns=["sensor_id", "t_on", "t_off", "strength_nT", "side", "veh"])
+    columns = ["sensor_id", "t_on", "t_off", "strength_nT", "side", "veh", "length"]
+    det = pd.DataFrame(rows, columns=columns)
     n = len(det)
     det["strength_nT"] *= rng.lognormal(0.0, 0.1, n)
     noise = rng.normal(0.0, sigma_time_s, n) if sigma_time_s > 0 else np.zeros(n)
     det["t_on"] += noise
     det["t_off"] += noise
     det = det[rng.random(n) >= p_miss]
+    # A long vehicle's event split in two by a 20 ms gap a third of the way through.
+    split = det[(det["length"] > 10.0) & (rng.random(len(det)) < p_split)]
+    if len(split):
+        cut = split["t_on"] + (split["t_off"] - split["t_on"]) / 3.0
+        second = split.assign(t_on=cut + 0.02)
+        det.loc[split.index, "t_off"] = cut
+        det = pd.concat([det, second], ignore_index=True)
     flip = rng.random(len(det)) < p_side_error
     det.loc[flip, "side"] = -det.loc[flip, "side"]
     span_h = (det["t_on"].max() - det["t_on"].min()) / 3600.0
@@ -89,6 +100,7 @@ def make_case(
                 "strength_nT": rng.lognormal(np.log(400.0), 0.5, t.size),
                 "side": rng.choice([-1, 1], t.size),
                 "veh": -1,
+                "length": 0.0,
             }
         )
         det = pd.concat([det, false], ignore_index=True)
@@ -96,4 +108,5 @@ def make_case(
     det.insert(0, "det_id", [f"d{i:06d}" for i in range(len(det))])
     det["side"] = det["side"].astype(np.int8)
     vehicle_of = det.pop("veh").to_numpy()
+    det = det.drop(columns="length")
     return Case(sensors, det, vehicle_of)

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from flowtrack import __version__
 from flowtrack.io import ContractError
+from flowtrack.solve import METHODS
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -43,6 +44,36 @@ def _cmd_evaluate(args) -> int:
     result = io.read_result(args.result_dir, truth.detections["det_id"].to_numpy())
     scores = metrics.evaluate(result, truth, gate_m=args.gate)
     print(json.dumps(scores.to_dict(), indent=2) if args.json else scores.to_text())
+    return EXIT_OK
+
+
+def _cmd_solve(args) -> int:
+    from flowtrack import io, solve, tracks
+
+    sensors = io.read_sensors(args.layout)
+    detections = io.read_detections(args.detections, sensors)
+    options = {"motion": args.motion} if args.method == "km" else {}
+    try:
+        estimator = solve.tracker(args.method, **options)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from exc
+    estimator.fit(detections, sensors)
+    written = io.write_result(args.output, estimator.result_)
+    summary = tracks.summarise(estimator.result_)
+    summary["detections"] = len(detections)
+    summary["seconds"] = estimator.timings_["total"]
+    summary["written"] = [str(p) for p in written]
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        speed = summary["mean_speed_mps"]
+        lanes = ", ".join(f"lane {k}: {n}" for k, n in summary["vehicles_per_lane"].items())
+        print(
+            f"{summary['vehicles']} vehicles ({summary['tracks']} tracks) from "
+            f"{len(detections)} detections, {summary['false_detections']} judged false"
+        )
+        print(f"mean speed {'-' if speed is None else f'{speed:.1f} m/s'}; {lanes or 'no lanes'}")
+        print(f"solved by {args.method} in {summary['seconds']:.2f} s; wrote {args.output}")
     return EXIT_OK
 
 
@@ -88,6 +119,34 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(run=_cmd_evaluate)
+
+    p = sub.add_parser(
+        "solve",
+        help="rebuild vehicle tracks from detections",
+        description="Rebuild every vehicle's track from the detections and a sensor layout, and "
+        "write assignments.csv (detection -> track, empty when judged false), tracks.csv (one "
+        "row per track: times in s, positions in m, mean speed in m/s, lane changes) and "
+        "trajectories.csv (smoothed front-bumper position in m and speed in m/s at each "
+        "detection) into OUTDIR, all three or none. Methods: "
+        + "; ".join(f"{m.name}: {m.description}" for m in METHODS.values())
+        + ". Prints vehicles, mean speed, vehicles per lane and the time taken.",
+    )
+    p.add_argument("detections", type=Path, help="detections table (CSV or Parquet)")
+    p.add_argument("--layout", type=Path, required=True, help="sensor layout table")
+    p.add_argument(
+        "-o", "--output", type=Path, required=True, metavar="OUTDIR", help="folder for the result"
+    )
+    p.add_argument(
+        "--method", choices=list(METHODS), default="km", help="tracking method (default km)"
+    )
+    p.add_argument(
+        "--motion",
+        choices=["cv", "ca"],
+        default="cv",
+        help="km: Kalman motion model, constant velocity or constant acceleration (default cv)",
+    )
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(run=_cmd_solve)
     return parser
 
 

@@ -1,0 +1,91 @@
+"""One entry point for every tracking method: :func:`solve` and the method registry.
+
+A method is a small record naming the estimator class that implements it (imported only
+when used, so an optional solver's missing dependency never breaks ``import flowtrack``);
+:data:`METHODS` is the registry, in preference order. Every estimator follows the same
+convention: ``Tracker(**options).fit(detections, layout)`` returns itself with ``result_``
+(a :class:`flowtrack.io.Result`) and ``timings_`` (seconds).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib import import_module
+
+import pandas as pd
+
+from flowtrack.io import Result
+from flowtrack.layout import Layout
+
+
+@dataclass(frozen=True)
+class Method:
+    """A tracking method: its name, the class implementing it and a one-line description."""
+
+    name: str
+    module: str
+    cls: str
+    description: str
+
+    def load(self) -> type:
+        """The estimator class (imports its module)."""
+        return getattr(import_module(self.module), self.cls)
+
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method(
+            "km",
+            "flowtrack.km",
+            "KMTracker",
+            "the paper's one-hop Kuhn-Munkres association with a CV/CA Kalman filter",
+        ),
+    )
+}
+"""Registered methods, in preference order."""
+
+
+def tracker(method: str = "km", **options):
+    """An unfitted estimator for ``method`` with ``options`` as its parameters.
+
+    Raises
+    ------
+    ValueError
+        For an unknown method or an option the method does not take.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}")
+    cls = METHODS[method].load()
+    try:
+        return cls(**options)
+    except TypeError as exc:
+        raise ValueError(f"method {method!r}: {exc}") from exc
+
+
+def solve(
+    detections: pd.DataFrame,
+    sensors: pd.DataFrame | Layout,
+    method: str = "km",
+    **options,
+) -> Result:
+    """Rebuild the vehicles' tracks from detections.
+
+    Parameters
+    ----------
+    detections : DataFrame
+        The contract's detections (``det_id, sensor_id, t_on, t_off`` s, ``strength_nT``,
+        ``side``), as read by :func:`flowtrack.io.read_detections`.
+    sensors : DataFrame or Layout
+        The sensor layout (``sensor_id, x_m, y_m[, line]``, metres) or its geometry.
+    method : str
+        A name in :data:`METHODS` (``"km"``).
+    **options
+        Parameters of the method's estimator (e.g. ``motion="ca"`` for ``"km"``).
+
+    Returns
+    -------
+    Result
+        ``assignments``, ``tracks`` and ``trajectories`` as the contract defines them.
+    """
+    return tracker(method, **options).fit(detections, sensors).result_
