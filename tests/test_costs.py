@@ -97,3 +97,31 @@ def test_fit_on_truth_recovers_the_generating_fault_rates():
     assert fitted.sigma_log_strength_same == pytest.approx(0.1, rel=0.15)
     # Fitting on nothing keeps the base model.
     assert costs.fit_link_model(feats.iloc[:0], geo, case.vehicle[:0]) == MODEL
+
+
+def test_fit_on_simulated_truth_recovers_the_simulators_rates():
+    simulate = pytest.importorskip("flowtrack.simulate", reason="needs the simulator (issue 3)")
+    sim = simulate.simulate(scenario="free", duration_s=600.0, seed=5)
+    cfg = sim.config.sensing
+    geo = layout.Layout.from_frame(sim.sensors)
+    feats = features.detection_features(sim.detections, geo)
+    truth = sim.truth.detections.set_index("det_id").loc[sim.detections["det_id"]]
+    fitted = costs.fit_link_model(feats, geo, truth["vehicle_id"].to_numpy())
+    # False events: the configured Poisson rate.
+    assert fitted.false_per_sensor_h == pytest.approx(cfg.false_rate_per_h, rel=0.5)
+    # Misses: the sensor's own misses plus lost report batches plus merged events.
+    assert cfg.miss_rate + cfg.batch_loss_rate <= fitted.p_miss <= cfg.miss_rate + 0.04
+    # Timing: NTP offsets and the sampling period's quantisation, both detections apart.
+    expected = np.hypot(cfg.clock_sd_s, cfg.sample_period_s / np.sqrt(12))
+    assert fitted.sigma_time_s == pytest.approx(expected, rel=0.25)
+    # Side errors at least the configured rate (straddling during lane changes adds some).
+    assert cfg.side_error_rate <= fitted.p_side_error <= 3 * cfg.side_error_rate
+    # Lane changes: as many as the truth trajectories hold.
+    traj = sim.truth.trajectories.sort_values(["vehicle_id", "t"])
+    same = traj["vehicle_id"].eq(traj["vehicle_id"].shift())
+    changes = (traj["lane"].diff().ne(0) & same).sum()
+    inside = traj["x_m"].clip(0.0, geo.x_m.max())
+    km = inside.groupby(traj["vehicle_id"]).agg(lambda s: s.max() - s.min()).sum() / 1000.0
+    assert fitted.lane_changes_per_km == pytest.approx(changes / km, rel=0.4)
+    # Far-lane sightings: cars hardly ever, stronger vehicles far more often.
+    assert fitted.p_far_line < 0.02 and fitted.far_line_strength_slope > 1.0

@@ -1,0 +1,33 @@
+"""Simulated cases for the benchmarks, generated once and cached outside the repository."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+CACHE = Path(os.environ.get("FLOWTRACK_BENCH_CACHE", "/tmp/flowtrack-bench"))
+"""Where generated cases are kept (never in the repository); ``$FLOWTRACK_BENCH_CACHE``."""
+
+PAPER_ROAD = {"road": {"length_m": 1640.0, "n_lanes": 2}}
+"""The paper's road test: 1.64 km of two lanes, sensors every 15 m on three lines."""
+
+
+def simulated_case(name: str, cache: Path = CACHE, **settings) -> Path:
+    """Folder of the case ``name`` simulated with ``settings`` (``flowtrack.simulate``),
+    written on first use and reused afterwards.
+
+    A case already in the cache is used as it is, so a changed simulator needs a fresh
+    cache (delete the folder).
+    """
+    folder = Path(cache) / name
+    if (folder / "detections.csv").exists():
+        return folder
+    try:
+        from flowtrack.simulate import simulate
+    except ImportError as exc:
+        raise SystemExit(
+            f"case {name!r} is not in {cache} and flowtrack.simulate is not importable; "
+            f"generate it with `flowtrack simulate -o {folder} ...` ({settings})"
+        ) from exc
+    simulate(**settings).write(folder)
+    return folder
