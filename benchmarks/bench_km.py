@@ -22,16 +22,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import resource
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
 from _cases import PAPER_ROAD, simulated_case
-from _results import RESULTS_DIR, write_json
+from _results import RESULTS_DIR, machine, write_json
 
 CASES = {
     "paper-1h": {"scenario": "free", "duration_s": 3600.0},
@@ -105,11 +103,7 @@ def main(argv=None) -> int:
     payload = {
         "benchmark": "KM baseline speed and memory, one simulated hour of the paper's road",
         "command": "PYTHONPATH=src nice python benchmarks/bench_km.py",
-        "machine": {
-            "python": sys.version.split()[0],
-            "numpy": np.__version__,
-            "platform": platform.platform(),
-        },
+        "machine": machine(),
         "road": PAPER_ROAD,
         "rows": rows,
     }

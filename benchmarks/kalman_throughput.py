@@ -17,13 +17,12 @@ asserts nothing.
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 import time
 import tracemalloc
 
 import numpy as np
-from _results import RESULTS_DIR, write_json
+from _results import RESULTS_DIR, machine, write_json
 
 from flowtrack.kalman import (
     MOTION_MODELS,
@@ -169,11 +168,7 @@ def main(argv=None) -> int:
     payload = {
         "benchmark": "batched Kalman filter throughput",
         "command": "PYTHONPATH=src nice python benchmarks/kalman_throughput.py",
-        "machine": {
-            "python": sys.version.split()[0],
-            "numpy": np.__version__,
-            "platform": platform.platform(),
-        },
+        "machine": machine(),
         "detections": int(track.size),
         "pad_tracks_s": t_pad,
         "models": rows,

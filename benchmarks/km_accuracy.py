@@ -18,14 +18,12 @@ those of :func:`flowtrack.metrics.evaluate`. Prints a table (mean over seeds) an
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 from _cases import simulated_case
-from _results import RESULTS_DIR, write_json
+from _results import RESULTS_DIR, machine, write_json
 
 SCENARIOS = ("free", "stopgo")
 VARIANTS = {
@@ -84,11 +82,7 @@ def main(argv=None) -> int:
     payload = {
         "benchmark": "KM baseline accuracy on simulated cases (default faults)",
         "command": "PYTHONPATH=src nice python benchmarks/km_accuracy.py",
-        "machine": {
-            "python": sys.version.split()[0],
-            "numpy": np.__version__,
-            "platform": platform.platform(),
-        },
+        "machine": machine(),
         "duration_s": args.duration,
         "mean": mean.reset_index().to_dict(orient="records"),
         "runs": rows,
