@@ -695,15 +695,23 @@ def isolated_detections(
     """Detections no neighbouring sensor confirms (the pre-processing's false detections).
 
     A detection at sensor ``s`` is confirmed when one of ``s``'s neighbours — on ``s``'s line
-    and the adjacent lines, the nearest sensor at or behind and the two nearest ahead and
-    behind — has a detection within the time a vehicle at ``speed`` (m/s, the local traffic
-    speed, allowed to be :data:`ISOLATION_SPEED_FACTOR` times faster or slower) needs to
-    cover the distance, widened by four timing sigmas of both detections.
+    and the adjacent lines, the two nearest sensors behind ``s``'s position and the three
+    nearest at or ahead of it (so the co-located sensor of the other lane line is one) — has
+    a detection within the time a vehicle at ``speed`` (m/s, the local traffic speed, allowed
+    to be :data:`ISOLATION_SPEED_FACTOR` times faster or slower) needs to cover the distance,
+    widened by four timing sigmas of both detections.
 
     Returns
     -------
     ndarray of bool
         True for the detections to drop.
+
+    Notes
+    -----
+    The windows are wide on purpose (a real vehicle must never be dropped), so in traffic of
+    more than a few hundred vehicles per hour a false event nearly always has some vehicle's
+    detection nearby and is left to the association, which ends it as a one-detection
+    vehicle (``min_detections``). The filter matters in sparse traffic.
     """
     n = len(feats)
     confirmed = np.zeros(n, dtype=bool)
