@@ -1,11 +1,15 @@
-"""The shared link likelihood: each term behaves as its docstring says."""
+"""The shared link likelihood: each term behaves as its docstring says; lane moves, lane
+posterior, uninformative signatures, timing noise, and parameter estimation from truth."""
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from roadcase import make_case
 
-from flowtrack import costs
+from flowtrack import costs, features, layout
 from flowtrack.layout import Layout
 
 MODEL = costs.LinkModel()
@@ -134,3 +138,118 @@ def test_fit_without_tracks_returns_base():
         }
     )
     assert costs.fit_link_model(feats, _layout(), np.array([])) == MODEL
+
+
+@pytest.mark.parametrize("n_lanes", [1, 2, 3])
+def test_lane_transition_keeps_probability_and_moves_to_neighbours(n_lanes):
+    prob = np.eye(n_lanes)
+    moved = costs.lane_transition(MODEL, prob, np.full(n_lanes, 1000.0))
+    np.testing.assert_allclose(moved.sum(axis=1), 1.0)
+    q = costs.lane_change_probability(MODEL, 1000.0)
+    np.testing.assert_allclose(np.diag(moved), 1.0 - q if n_lanes > 1 else 1.0)
+    if n_lanes == 3:
+        np.testing.assert_allclose(moved[1], [q / 2, 1 - q, q / 2])
+        np.testing.assert_allclose(moved[0], [1 - q, q, 0.0])
+
+
+def test_lane_posterior_follows_the_side_reading():
+    # A vehicle unsure of its lane, seen by the centre line of two lanes.
+    prior = np.array([[0.5, 0.5], [0.5, 0.5], [0.5, 0.5]])
+    post = costs.lane_posterior(
+        MODEL, prior, np.array([1, 1, 1]), np.array([1, -1, 0]), np.zeros(3)
+    )
+    np.testing.assert_allclose(post.sum(axis=1), 1.0)
+    assert post[0, 1] > 0.9  # side +1 on line 1: lane 1
+    assert post[1, 0] > 0.9  # side -1 on line 1: lane 0
+    np.testing.assert_allclose(post[2], [0.5, 0.5])  # side unknown: no evidence
+    # The lane the score picks is the posterior's mode.
+    _, best = costs.lane_loglik(MODEL, prior[:2], np.array([1, 1]), np.array([1, -1]), np.zeros(2))
+    assert list(best) == [1, 0]
+
+
+def test_infinite_predicted_variance_carries_no_signature_evidence():
+    occ = costs.occupancy_loglik(MODEL, np.array([0.3, 0.3]), np.log([0.3, 3.0]), np.inf)
+    strength = costs.strength_loglik(
+        MODEL, np.log([3000.0, 3000.0]), np.log([3000.0, 30.0]), np.array([True, False]), np.inf
+    )
+    np.testing.assert_array_equal(occ, 0.0)
+    np.testing.assert_array_equal(strength, 0.0)
+    # A finite prediction still rewards a match and punishes a clash.
+    occ = costs.occupancy_loglik(MODEL, np.array([0.3, 0.3]), np.log([0.3, 3.0]), 0.0)
+    assert occ[0] > 0 > occ[1]
+
+
+def test_time_term_counts_the_timing_noise_of_the_given_detections():
+    gaussian = replace(MODEL, p_time_outlier=0.0, p_travel_broad=0.0)
+    one = costs.time_loglik(gaussian, 0.0, 0.0, 0.0, n_timing=1)
+    two = costs.time_loglik(gaussian, 0.0, 0.0, 0.0)
+    sigma = MODEL.sigma_time_s
+    assert one == pytest.approx(-0.5 * np.log(2 * np.pi * sigma**2))
+    assert two == pytest.approx(-0.5 * np.log(2 * np.pi * 2 * sigma**2))
+
+
+def test_outliers_bound_the_penalty_of_a_far_detection():
+    far = np.array([0.0, 0.1, 0.3])  # s, against a prediction of 0 +- 35 ms
+    robust = costs.time_loglik(MODEL, far, 0.0, 0.0)
+    gaussian = costs.time_loglik(
+        replace(MODEL, p_time_outlier=0.0, p_travel_broad=0.0), far, 0.0, 0.0
+    )
+    # At the prediction only the core's weight (1 - p_time_outlier - p_travel_broad) differs.
+    assert robust[0] == pytest.approx(gaussian[0], abs=0.07)
+    assert gaussian[2] < -30 and robust[2] > -8
+    assert np.all(np.diff(robust) < 0)
+    # Signature terms: never below log p_signature_outlier.
+    clash = costs.strength_loglik(MODEL, np.log([30.0]), np.log([3000.0]), np.array([True]))
+    assert clash[0] == pytest.approx(np.log(MODEL.p_signature_outlier), abs=1e-3)
+
+
+def test_fit_on_truth_recovers_the_generating_fault_rates():
+    case = make_case(
+        n_lanes=2,
+        n_cross_sections=60,
+        vehicles_per_lane=150,
+        p_miss=0.04,
+        false_per_sensor_h=20.0,
+        p_side_error=0.06,
+        sigma_time_s=0.02,
+        seed=3,
+    )
+    geo = layout.Layout.from_frame(case.sensors)
+    feats = features.detection_features(case.detections, geo)
+    fitted = costs.fit_link_model(feats, geo, case.vehicle)
+    assert fitted.p_miss == pytest.approx(0.04, rel=0.15)
+    assert fitted.false_per_sensor_h == pytest.approx(20.0, rel=0.15)
+    assert fitted.p_side_error == pytest.approx(0.06, rel=0.15)
+    assert fitted.sigma_time_s == pytest.approx(0.02, rel=0.1)
+    # Per-event strength noise of 10 % (log-normal) on each detection of a vehicle.
+    assert fitted.sigma_log_strength_same == pytest.approx(0.1, rel=0.15)
+    # Fitting on nothing keeps the base model.
+    assert costs.fit_link_model(feats.iloc[:0], geo, case.vehicle[:0]) == MODEL
+
+
+def test_fit_on_simulated_truth_recovers_the_simulators_rates():
+    simulate = pytest.importorskip("flowtrack.simulate", reason="needs the simulator (issue 3)")
+    sim = simulate.simulate(scenario="free", duration_s=600.0, seed=5)
+    cfg = sim.config.sensing
+    geo = layout.Layout.from_frame(sim.sensors)
+    feats = features.detection_features(sim.detections, geo)
+    truth = sim.truth.detections.set_index("det_id").loc[sim.detections["det_id"]]
+    fitted = costs.fit_link_model(feats, geo, truth["vehicle_id"].to_numpy())
+    # False events: the configured Poisson rate.
+    assert fitted.false_per_sensor_h == pytest.approx(cfg.false_rate_per_h, rel=0.5)
+    # Misses: the sensor's own misses plus lost report batches plus merged events.
+    assert cfg.miss_rate + cfg.batch_loss_rate <= fitted.p_miss <= cfg.miss_rate + 0.04
+    # Timing: NTP offsets and the sampling period's quantisation, both detections apart.
+    expected = np.hypot(cfg.clock_sd_s, cfg.sample_period_s / np.sqrt(12))
+    assert fitted.sigma_time_s == pytest.approx(expected, rel=0.25)
+    # Side errors at least the configured rate (straddling during lane changes adds some).
+    assert cfg.side_error_rate <= fitted.p_side_error <= 3 * cfg.side_error_rate
+    # Lane changes: as many as the truth trajectories hold.
+    traj = sim.truth.trajectories.sort_values(["vehicle_id", "t"])
+    same = traj["vehicle_id"].eq(traj["vehicle_id"].shift())
+    changes = (traj["lane"].diff().ne(0) & same).sum()
+    inside = traj["x_m"].clip(0.0, geo.x_m.max())
+    km = inside.groupby(traj["vehicle_id"]).agg(lambda s: s.max() - s.min()).sum() / 1000.0
+    assert fitted.lane_changes_per_km == pytest.approx(changes / km, rel=0.4)
+    # Far-lane sightings: cars hardly ever, stronger vehicles far more often.
+    assert fitted.p_far_line < 0.02 and fitted.far_line_strength_slope > 1.0

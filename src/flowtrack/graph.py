@@ -242,6 +242,7 @@ def link_scores(
         occupancy_var=occ_var,
         strength_var=strength_var,
         speed_mps=predictor.speed_mps[source],
+        source_log_strength=features["log_strength"].to_numpy()[source],
         log_null_density=None if log_null_density is None else log_null_density[target],
     )
 
@@ -545,9 +546,13 @@ def _candidate_links(
             exit_loglik[q_src] + entry_floor - sig_bound - costs.detect_loglik(model, miss[q_pair])
         )
         half = costs.time_window(model, var, need)
-        lo = np.maximum(mean - half, lo_hard[q_pair])
-        hi = np.minimum(mean + half, hi_hard[q_pair])
-        open_ = np.isfinite(half) & (lo <= hi)
+        broad_lo, broad_hi = costs.broad_travel_window_above(model, dx, mean, need)
+        with np.errstate(invalid="ignore"):
+            lo = np.fmin(mean - half, broad_lo)
+            hi = np.fmax(mean + half, broad_hi)
+        lo = np.maximum(lo, lo_hard[q_pair])
+        hi = np.minimum(hi, hi_hard[q_pair])
+        open_ = np.isfinite(lo) & np.isfinite(hi) & (lo <= hi)
         base = b[q_pair] * stride + (t_on[q_src] - t0)
         first = np.searchsorted(key, base + lo, side="left")
         last = np.searchsorted(key, base + hi, side="right")

@@ -116,6 +116,7 @@ def far_candidates(
             features["line"].to_numpy()[b],
             features["side"].to_numpy()[b],
             strength[b] - strength[a],
+            strength[a],
         )
         parts.append(_positive(a, b, score))
     return pd.concat([empty, *parts], ignore_index=True) if parts else empty
