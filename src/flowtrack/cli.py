@@ -16,6 +16,8 @@ from pathlib import Path
 from flowtrack import __version__
 from flowtrack.io import ContractError
 from flowtrack.solve import METHODS
+from flowtrack.solvers import SOLVERS
+from flowtrack.windows import OVERLAP_S, WINDOW_S
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -116,17 +118,75 @@ def _cmd_simulate(args) -> int:
     return EXIT_OK
 
 
+def _solve_options(args) -> dict:
+    """The chosen method's estimator parameters from the command line."""
+    from flowtrack import units
+
+    flow_only = {"--window": args.window, "--overlap": args.overlap, "--solver": args.solver}
+    flow_only["--jobs"] = args.jobs
+    if args.method != "flow":
+        given = [name for name, value in flow_only.items() if value is not None]
+        if given:
+            raise BadInput(f"{', '.join(given)}: only for --method flow")
+        return {"motion": args.motion or "cv"}
+    if args.motion not in (None, "cv"):
+        raise BadInput("--motion ca: the flow method's track states are constant-velocity")
+    try:
+        window = units.duration_s(args.window or f"{WINDOW_S}s")
+        overlap = units.duration_s(args.overlap or f"{OVERLAP_S}s")
+    except ValueError as exc:
+        raise BadInput(str(exc)) from exc
+    if not window > 0 or not 0 <= overlap < window:
+        raise BadInput(f"need --window > 0 and 0 <= --overlap < --window, got {window}, {overlap}")
+    return {
+        "window_s": window,
+        "overlap_s": overlap,
+        "solver": args.solver,
+        "n_jobs": args.jobs or 1,
+    }
+
+
+class _WindowBar:
+    """A tqdm bar over windows on stderr: only on a terminal, only after 2 s."""
+
+    def __init__(self):
+        from tqdm import tqdm
+
+        self.bar = tqdm(
+            desc="windows",
+            unit="window",
+            file=sys.stderr,
+            delay=2.0,
+            disable=not sys.stderr.isatty(),
+            leave=False,
+        )
+
+    def __call__(self, done: int, total: int) -> None:
+        self.bar.total = total
+        self.bar.update(done - self.bar.n)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
 def _cmd_solve(args) -> int:
     from flowtrack import io, solve, tracks
 
     sensors = io.read_sensors(args.layout)
     detections = io.read_detections(args.detections, sensors)
-    options = {"motion": args.motion} if args.method == "km" else {}
+    options = _solve_options(args)
+    bar = _WindowBar() if args.method == "flow" else None
+    if bar is not None:
+        options["progress"] = bar
     try:
         estimator = solve.tracker(args.method, **options)
     except ValueError as exc:
         raise BadInput(str(exc)) from exc
-    estimator.fit(detections, sensors)
+    try:
+        estimator.fit(detections, sensors)
+    finally:
+        if bar is not None:
+            bar.close()
     written = io.write_result(args.output, estimator.result_)
     summary = tracks.summarise(estimator.result_)
     summary["detections"] = len(detections)
@@ -261,13 +321,36 @@ def build_parser() -> argparse.ArgumentParser:
         "-o", "--output", type=Path, required=True, metavar="OUTDIR", help="folder for the result"
     )
     p.add_argument(
-        "--method", choices=list(METHODS), default="km", help="tracking method (default km)"
+        "--method", choices=list(METHODS), default="flow", help="tracking method (default flow)"
+    )
+    p.add_argument(
+        "--window",
+        help=f"flow: window length, e.g. 60s or 2min (default {WINDOW_S:g} s); longer than "
+        "the data solves everything at once",
+    )
+    p.add_argument(
+        "--overlap",
+        help=f"flow: overlap of consecutive windows (default {OVERLAP_S:g} s); decisions are "
+        "kept up to its middle",
+    )
+    p.add_argument(
+        "--solver",
+        choices=list(SOLVERS),
+        help="flow: min-cost flow backend (default: the first installed of "
+        + ", ".join(SOLVERS)
+        + ")",
+    )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        choices=[1, 2],
+        help="flow: processes solving windows at once; the result is the same (default 1)",
     )
     p.add_argument(
         "--motion",
         choices=["cv", "ca"],
-        default="cv",
-        help="km: Kalman motion model, constant velocity or constant acceleration (default cv)",
+        help="km: Kalman motion model, constant velocity or constant acceleration (default "
+        "cv); flow tracks are constant-velocity",
     )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(run=_cmd_solve)

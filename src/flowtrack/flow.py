@@ -24,7 +24,14 @@ import pandas as pd
 from flowtrack import satellites
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features
-from flowtrack.graph import FlowGraph, LinkPredictor, build_graph, track_labels, track_scores
+from flowtrack.graph import (
+    DetectionPrior,
+    FlowGraph,
+    build_graph,
+    detection_null_density,
+    track_labels,
+    track_scores,
+)
 from flowtrack.layout import Layout
 from flowtrack.predictors import TrackPredictor
 from flowtrack.solvers import FlowSolution, solve_flow
@@ -43,14 +50,53 @@ def _changed(old: np.ndarray | None, new: np.ndarray) -> int:
 
 
 @dataclass(frozen=True)
+class Context:
+    """Detections around a set of graph nodes that their scores need but that are no nodes:
+    a window's neighbours in time (:mod:`flowtrack.windows`).
+
+    The null densities, the satellites and the track predictions read every detection of
+    ``features``; the graph holds only the ``nodes``.
+
+    Attributes
+    ----------
+    features : DataFrame
+        :func:`flowtrack.features.detection_features` of the nodes and their neighbours.
+    nodes : int array
+        Rows of ``features`` that are the graph's detections, in the graph's order.
+    labels : int array (len(features),)
+        Track of each neighbour decided already (−1: none; ignored for the nodes). New
+        tracks are numbered from ``next_id``, which must exceed them.
+    carried_labels : int array
+        Track of each carried node (as ``carried`` orders them).
+    next_id : int
+    speed_mps : array (len(features),)
+        Speed prior of every detection, m/s.
+    """
+
+    features: pd.DataFrame
+    nodes: np.ndarray
+    labels: np.ndarray
+    carried_labels: np.ndarray
+    next_id: int
+    speed_mps: np.ndarray
+
+
+@dataclass(frozen=True)
 class Passes:
-    """What :func:`solve_passes` found (see :class:`FlowTracker` for the attributes)."""
+    """What :func:`solve_passes` found (see :class:`FlowTracker` for the attributes).
+
+    ``chain`` and ``labels`` are per node, in the context's numbering: a carried node's
+    track keeps its label, new tracks are ``next_id + 0, 1, …`` in the order of their first
+    node; ``n_new`` is how many numbers were used. ``labels`` may name a neighbour's track
+    (a satellite of a detection outside the graph).
+    """
 
     graph: FlowGraph
     solution: FlowSolution
     chain: np.ndarray
     labels: np.ndarray
     satellite: np.ndarray
+    n_new: int
     passes: pd.DataFrame
 
 
@@ -64,32 +110,29 @@ def solve_passes(
     window: tuple[float, float] | None = None,
     n_passes: int = 3,
     carried: np.ndarray | None = None,
-    prior: LinkPredictor | None = None,
-    track_predictor=None,
+    context: Context | None = None,
 ) -> Passes:
     """The iterative re-weighting over one set of detections, then the satellites.
 
     Parameters
     ----------
     features : DataFrame
-        :func:`flowtrack.features.detection_features` of the detections.
+        :func:`flowtrack.features.detection_features` of the detections (the nodes).
     layout, model, solver, max_skip, window, n_passes
         As for :class:`FlowTracker`.
     carried : array of int, optional
         Detections that start carried tracks (:func:`flowtrack.graph.build_graph`); they stay
-        in their tracks (never attached elsewhere as satellites).
-    prior : LinkPredictor, optional
-        Predictions of the first pass; :class:`flowtrack.graph.DetectionPrior` if omitted.
-    track_predictor : callable, optional
-        ``track_predictor(chain_labels) → LinkPredictor`` for the later passes and the
-        satellites; :class:`flowtrack.predictors.TrackPredictor` of the features if omitted.
+        in their tracks (never attached elsewhere as satellites, never dissolved).
+    context : Context, optional
+        The detections around them; none if omitted.
     """
-    if track_predictor is None:
-
-        def track_predictor(chain):
-            return TrackPredictor(features, layout, model, chain)
-
-    predictor, chain, rows = prior, None, []
+    n = len(features)
+    carried = np.zeros(0, dtype=np.int64) if carried is None else np.asarray(carried)
+    if context is None:
+        context = Context(features, np.arange(n), np.full(n, -1), np.zeros(0, int), 0, None)
+    nodes, around = context.nodes, context.features
+    prior = DetectionPrior(around, layout, model, context.speed_mps)
+    predictor, chain, labels, rows = prior, None, None, []
     for _ in range(max(int(n_passes), 1)):
         start = time.perf_counter()
         graph = build_graph(
@@ -98,9 +141,10 @@ def solve_passes(
             model,
             max_skip=max_skip,
             window=window,
-            predictor=predictor,
+            predictor=_Nodes(predictor, nodes),
             features=features,
             carried=carried,
+            log_null=detection_null_density(model, around, layout, predictor)[nodes],
         )
         built = time.perf_counter()
         solution = solve_flow(graph, solver)
@@ -117,18 +161,53 @@ def solve_passes(
             }
         )
         chain = new
-        predictor = track_predictor(chain)
-        labels, satellite = _absorb(
-            model, layout, features, predictor, graph, solution, chain, carried
+        identity = np.full(int(chain.max(initial=-1)) + 1, -1, dtype=np.int64)
+        identity[chain[carried]] = context.carried_labels
+        fresh = np.flatnonzero(identity < 0)
+        identity[fresh] = context.next_id + np.arange(fresh.size)
+        labels = context.labels.copy()
+        labels[nodes] = np.where(chain >= 0, identity[chain], -1)
+        predictor = TrackPredictor(around, layout, model, labels, speed_mps=prior.speed_mps)
+        scores = track_scores(graph, solution.flow, chain)
+        scores.index = identity[scores.index.to_numpy()]
+        absorbed, satellite = _absorb(
+            model, layout, around, predictor, labels, scores, nodes[carried], nodes
         )
         if changed == 0:
             break
-    return Passes(graph, solution, chain, labels, satellite, pd.DataFrame(rows))
+    return Passes(
+        graph,
+        solution,
+        labels[nodes],
+        absorbed[nodes],
+        satellite[nodes],
+        int(fresh.size),
+        pd.DataFrame(rows),
+    )
 
 
-def _absorb(model, layout, features, predictor, graph, solution, chain, carried):
-    """Attach split and far-line satellites to the chains (:mod:`flowtrack.satellites`)."""
-    lane = np.argmax(predictor.lane_prob(np.arange(len(chain))), axis=1)
+class _Nodes:
+    """A :class:`flowtrack.graph.LinkPredictor` over the nodes: node ``i`` is row
+    ``nodes[i]`` of the predictor's detections."""
+
+    def __init__(self, predictor, nodes: np.ndarray):
+        self.predictor, self.nodes = predictor, nodes
+        self.speed_mps = predictor.speed_mps[nodes]
+
+    def travel(self, source, dx_m):
+        return self.predictor.travel(self.nodes[source], dx_m)
+
+    def lane_prob(self, source):
+        return self.predictor.lane_prob(self.nodes[source])
+
+    def signature(self, source, target, same_line):
+        return self.predictor.signature(self.nodes[source], self.nodes[target], same_line)
+
+
+def _absorb(model, layout, features, predictor, labels, scores, carried, nodes):
+    """Attach split and far-line satellites to the chains (:mod:`flowtrack.satellites`):
+    any labelled detection may host, only nodes that are not carried may be attached."""
+    lane = np.argmax(predictor.lane_prob(np.arange(len(labels))), axis=1)
     candidates = pd.concat(
         [
             satellites.split_candidates(model, features),
@@ -136,10 +215,14 @@ def _absorb(model, layout, features, predictor, graph, solution, chain, carried)
         ],
         ignore_index=True,
     )
-    if carried is not None:
-        candidates = candidates[~np.isin(candidates["satellite"].to_numpy(), carried)]
-    scores = track_scores(graph, solution.flow, chain)
-    return satellites.absorb(chain, candidates, scores)
+    attachable = np.zeros(len(labels), dtype=bool)
+    attachable[nodes] = True
+    attachable[carried] = False
+    candidates = candidates[attachable[candidates["satellite"].to_numpy()]]
+    # Tracks decided elsewhere, and carried ones, are never dissolved here.
+    scores = scores.reindex(np.unique(labels[labels >= 0]), fill_value=np.inf)
+    scores[np.unique(labels[carried])] = np.inf
+    return satellites.absorb(labels, candidates, scores)
 
 
 class FlowTracker:
@@ -230,8 +313,8 @@ class FlowTracker:
         )
         self.graph_, self.solution_, self.passes_ = found.graph, found.solution, found.passes
         self.labels_, self.chain_labels_, self.satellite_ = (
-            found.labels,
-            found.chain,
+            found.labels.astype(np.int32),
+            found.chain.astype(np.int32),
             found.satellite,
         )
         self.build_time_s_ = features_s + float(self.passes_["build_s"].sum())

@@ -592,6 +592,7 @@ def build_graph(
     predictor: LinkPredictor | None = None,
     features: pd.DataFrame | None = None,
     carried: np.ndarray | None = None,
+    log_null: np.ndarray | None = None,
 ) -> FlowGraph:
     """Build the time-space graph of a set of detections.
 
@@ -623,6 +624,9 @@ def build_graph(
         for the flow already carried into it, costs ``−(exit cost + 1 nat)`` so that every
         optimum takes it — the optima of a supply of one unit at the detection, kept as a
         circulation. The objective then includes ``Σ −(exit cost + 1)`` over them.
+    log_null : array, optional
+        Each detection's :func:`detection_null_density` (1/s) if computed already, e.g. over
+        a wider set of detections than the graph's (a window's neighbours in time).
 
     Returns
     -------
@@ -643,7 +647,8 @@ def build_graph(
         empty = np.zeros(0)
         return _assemble(n, (empty,) * 6, (empty,) * 4, window, max_skip)
     predictor = predictor or DetectionPrior(features, layout, model)
-    log_null = detection_null_density(model, features, layout, predictor)
+    if log_null is None:
+        log_null = detection_null_density(model, features, layout, predictor)
     ends = _entry_exit_loglik(model, layout, features, predictor.speed_mps, window, log_null)
     is_carried = np.zeros(n, dtype=bool)
     if carried is not None:

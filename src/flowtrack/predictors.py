@@ -21,7 +21,7 @@ from flowtrack import kalman
 from flowtrack.costs import LinkModel
 from flowtrack.graph import DetectionPrior
 from flowtrack.layout import Layout
-from flowtrack.tracks import DETECTION_LEAD_M, SMOOTHING_Q, track_lanes
+from flowtrack.tracks import SMOOTHING_Q, track_lanes, track_states
 
 LANE_CONFIDENCE = 0.98
 """Probability given to a track's own lane at a source; the rest is shared by the others."""
@@ -86,16 +86,8 @@ class TrackPredictor:
         if rows.size == 0:
             return
         t = features["t_on"].to_numpy()[rows]
-        z = features["x_m"].to_numpy()[rows] - DETECTION_LEAD_M
-        padded = kalman.pad_tracks(labels[rows], t, z)
-        first = np.zeros(padded.track.size, dtype=np.intp)
-        first[padded.row[padded.col == 0]] = np.flatnonzero(padded.col == 0)
-        v0 = self.speed_mps[rows][first]
-        x0, P0 = kalman.initial_state("cv", padded.z[:, 0], v0, 4.0, (0.5 * v0) ** 2 + 1.0)
-        r = kalman.measurement_variance(v0)[:, None]
-        filtered = kalman.filter_batch(padded.t, padded.z, x0, P0, q, r)
-        self._x[rows] = filtered.x[padded.row, padded.col]
-        self._P[rows] = filtered.P[padded.row, padded.col]
+        x, P = track_states(features, labels, self.speed_mps, q, smooth=False)
+        self._x[rows], self._P[rows] = x[rows], P[rows]
         speed = np.maximum(self._x[rows, 1], model.v_min_mps)
         self.speed_mps[rows] = speed
 

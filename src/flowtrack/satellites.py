@@ -122,6 +122,23 @@ def far_candidates(
     return pd.concat([empty, *parts], ignore_index=True) if parts else empty
 
 
+def reach_s(
+    model: LinkModel, features: pd.DataFrame, layout: Layout, speed_mps: np.ndarray
+) -> np.ndarray:
+    """How far in time (s, either way) a detection's satellites can be from it as a host:
+    the longest of :func:`split_candidates`' gap after its end and :func:`far_candidates`'
+    time window at its speed. A caller that scores only some detections (a window) needs
+    the hosts this close to them."""
+    occupancy = features["t_off"].to_numpy(dtype=float) - features["t_on"].to_numpy(dtype=float)
+    split = occupancy + MAX_SPLIT_GAP_S + 4.0 * np.sqrt(2.0) * model.sigma_time_s
+    if layout.n_lanes < 2 or not len(features):
+        return split
+    spacing = float(np.median(np.diff(np.sort(layout.x_m[layout.line == 0]))))
+    mean, var = costs.travel_prediction(model, np.full(len(features), 1.5 * spacing), speed_mps)
+    var = var + 2.0 * model.sigma_time_s**2 + model.p_time_outlier * model.sigma_time_outlier_s**2
+    return np.maximum(split, mean + 4.0 * np.sqrt(var))
+
+
 def _positive(host, satellite, score) -> pd.DataFrame:
     keep = np.isfinite(score) & (score > 0)
     return pd.DataFrame(

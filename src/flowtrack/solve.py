@@ -36,6 +36,12 @@ METHODS: dict[str, Method] = {
     m.name: m
     for m in (
         Method(
+            "flow",
+            "flowtrack.windows",
+            "WindowedFlowTracker",
+            "the global min-cost flow over the time-space graph, solved in sliding windows",
+        ),
+        Method(
             "km",
             "flowtrack.km",
             "KMTracker",
@@ -46,7 +52,7 @@ METHODS: dict[str, Method] = {
 """Registered methods, in preference order."""
 
 
-def tracker(method: str = "km", **options):
+def tracker(method: str = "flow", **options):
     """An unfitted estimator for ``method`` with ``options`` as its parameters.
 
     Raises
@@ -66,7 +72,7 @@ def tracker(method: str = "km", **options):
 def solve(
     detections: pd.DataFrame,
     sensors: pd.DataFrame | Layout,
-    method: str = "km",
+    method: str = "flow",
     **options,
 ) -> Result:
     """Rebuild the vehicles' tracks from detections.
@@ -79,9 +85,10 @@ def solve(
     sensors : DataFrame or Layout
         The sensor layout (``sensor_id, x_m, y_m[, line]``, metres) or its geometry.
     method : str
-        A name in :data:`METHODS` (``"km"``).
+        A name in :data:`METHODS` (``"flow"``, the default, or ``"km"``).
     **options
-        Parameters of the method's estimator (e.g. ``motion="ca"`` for ``"km"``).
+        Parameters of the method's estimator (e.g. ``window_s=60`` for ``"flow"``,
+        ``motion="ca"`` for ``"km"``).
 
     Returns
     -------

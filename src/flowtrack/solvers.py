@@ -320,10 +320,11 @@ def installed_solvers() -> list[str]:
 def get_solver(name: str | None = None) -> Solver:
     """The backend ``name``, or the first installed one when ``name`` is ``None``."""
     if name is None:
-        installed = installed_solvers()
-        if not installed:
+        # The first one that is there; probing stops there (the LP backends' probe imports
+        # cvxpy, which takes seconds).
+        name = next((n for n, backend in SOLVERS.items() if backend.is_installed()), None)
+        if name is None:
             raise SolverError("no min-cost flow solver is installed")
-        name = installed[0]
     if name not in SOLVERS:
         raise ValueError(f"unknown solver {name!r}; choose from {', '.join(SOLVERS)}")
     if not SOLVERS[name].is_installed():

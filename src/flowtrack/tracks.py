@@ -50,38 +50,63 @@ def track_order(features: pd.DataFrame, labels: np.ndarray) -> np.ndarray:
     return out
 
 
-def smooth_tracks(features: pd.DataFrame, number: np.ndarray, q: float = SMOOTHING_Q):
-    """RTS-smoothed front-bumper position (m) and speed (m/s) at each detection.
+def track_states(
+    features: pd.DataFrame,
+    number: np.ndarray,
+    speed_prior_mps: np.ndarray,
+    q: float = SMOOTHING_Q,
+    smooth: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Constant-velocity state of each detection's track at that detection.
 
-    ``number`` is the track of each detection (−1: none; those rows get NaN). Tracks are
-    smoothed all at once with :func:`flowtrack.kalman.filter_batch` on padded rows.
+    The front bumper at ``x_sensor − DETECTION_LEAD_M`` is filtered along each track in time
+    (:func:`flowtrack.kalman.filter_batch`) from its first detection, whose speed prior
+    ``speed_prior_mps`` starts it (variance ``(v/2)² + 1``); ``smooth`` adds the RTS pass.
+    ``number`` is the track of each detection (−1: none; those rows get NaN).
+
+    Returns
+    -------
+    x : (n, 2) array
+        Position (m) and speed (m/s).
+    P : (n, 2, 2) array
+        Their covariance.
     """
     n = len(features)
-    position, speed = np.full(n, np.nan), np.full(n, np.nan)
+    x, P = np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan)
     tracked = np.flatnonzero(number >= 0)
     if tracked.size == 0:
-        return position, speed
+        return x, P
     # Tracks of about the same length are padded together: one rectangle for all would
     # cost (tracks × the longest track) filter steps instead of about the detections.
     length = np.bincount(number[tracked])
     bucket = np.ceil(np.log2(length[number[tracked]])).astype(np.int64)
     t_all = features["t_on"].to_numpy()
     z_all = features["x_m"].to_numpy() - DETECTION_LEAD_M
-    v_all = features["occupancy_speed_mps"].to_numpy()
+    v_all = np.asarray(speed_prior_mps, dtype=float)
     for b in np.unique(bucket):
         rows = tracked[bucket == b]
         padded = kalman.pad_tracks(number[rows], t_all[rows], z_all[rows])
-        # Start each track at its first detection with its own occupancy-speed reading.
         first = np.zeros(padded.track.size, dtype=np.intp)
         first[padded.row[padded.col == 0]] = np.flatnonzero(padded.col == 0)
         v0 = v_all[rows][first]
         x0, P0 = kalman.initial_state("cv", padded.z[:, 0], v0, 4.0, (0.5 * v0) ** 2 + 1.0)
         r = kalman.measurement_variance(v0)[:, None]
         filtered = kalman.filter_batch(padded.t, padded.z, x0, P0, q, r)
-        xs, _ = kalman.rts_smooth(padded.t, filtered.x, filtered.P, q)
-        position[rows] = xs[padded.row, padded.col, 0]
-        speed[rows] = xs[padded.row, padded.col, 1]
-    return position, speed
+        xs, Ps = filtered.x, filtered.P
+        if smooth:
+            xs, Ps = kalman.rts_smooth(padded.t, xs, Ps, q)
+        x[rows], P[rows] = xs[padded.row, padded.col], Ps[padded.row, padded.col]
+    return x, P
+
+
+def smooth_tracks(features: pd.DataFrame, number: np.ndarray, q: float = SMOOTHING_Q):
+    """RTS-smoothed front-bumper position (m) and speed (m/s) at each detection.
+
+    ``number`` is the track of each detection (−1: none; those rows get NaN). Each track
+    starts from its first detection's own occupancy-speed reading (:func:`track_states`).
+    """
+    x, _ = track_states(features, number, features["occupancy_speed_mps"].to_numpy(), q)
+    return x[:, 0], x[:, 1]
 
 
 def track_lanes(features: pd.DataFrame, number: np.ndarray, n_lanes: int) -> np.ndarray:

@@ -63,14 +63,12 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from flowtrack import costs
+from flowtrack import costs, satellites
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features, local_speed
-from flowtrack.flow import solve_passes
-from flowtrack.graph import DetectionPrior, sensor_pairs
+from flowtrack.flow import Context, solve_passes
+from flowtrack.graph import sensor_pairs
 from flowtrack.layout import Layout
-from flowtrack.predictors import TrackPredictor
-from flowtrack.solvers import installed_solvers
 
 WINDOW_S = 60.0
 """Default window length, s."""
@@ -124,13 +122,21 @@ def window_grid(
     return pd.DataFrame({"start": start, "end": end, "commit": commit})
 
 
-def assignment_changes(labels_a: np.ndarray, labels_b: np.ndarray, t_on: np.ndarray) -> float:
+def assignment_changes(
+    labels_a: np.ndarray,
+    labels_b: np.ndarray,
+    t_on: np.ndarray,
+    satellite_a: np.ndarray | None = None,
+    satellite_b: np.ndarray | None = None,
+) -> float:
     """Share of detections assigned differently by two labellings of the same detections.
 
-    A detection's assignment is what precedes it in its track — the previous detection of
-    the same label in ``(t_on, row)`` order, "first of a track", or "false" for a negative
-    label — so the measure ignores how the tracks are numbered and counts a cut or a joined
-    track once, at the detection where it happens.
+    A chain detection's assignment is what precedes it in its track's chain — the previous
+    chain detection of the same label in ``(t_on, row)`` order, "first of a track", or
+    "false" for a negative label — so the measure ignores how the tracks are numbered and
+    counts a cut or a joined track once, at the detection where it happens. A satellite's
+    (:mod:`flowtrack.satellites`) assignment is the track it hangs on, named by its first
+    chain detection.
 
     Parameters
     ----------
@@ -138,27 +144,37 @@ def assignment_changes(labels_a: np.ndarray, labels_b: np.ndarray, t_on: np.ndar
         Track labels, negative for false detections.
     t_on : float array (n,)
         Detection times, s.
+    satellite_a, satellite_b : bool arrays (n,), optional
+        Detections attached beside their track's chain; none if omitted.
 
     Returns
     -------
     float
         Changed share in ``[0, 1]`` (0 for no detections).
     """
+    t_on = np.asarray(t_on, dtype=float)
 
-    def predecessor(labels: np.ndarray) -> np.ndarray:
-        labels = np.asarray(labels)
+    def assignment(labels: np.ndarray, satellite) -> np.ndarray:
+        labels = np.asarray(labels, dtype=np.int64)
+        satellite = np.zeros(labels.size, bool) if satellite is None else np.asarray(satellite)
         out = np.full(labels.size, -2, dtype=np.int64)  # -2: false, -1: first of a track
-        rows = np.flatnonzero(labels >= 0)
+        rows = np.flatnonzero((labels >= 0) & ~satellite)
         rows = rows[np.lexsort((rows, t_on[rows], labels[rows]))]
         same = labels[rows][1:] == labels[rows][:-1]
         out[rows] = -1
         out[rows[1:][same]] = rows[:-1][same]
+        # A track is named by its first chain detection (its first member if it has none).
+        named = np.flatnonzero(labels >= 0)
+        named = np.concatenate([rows[np.r_[True, ~same][: rows.size]], named])
+        name = np.full(int(labels.max(initial=-1)) + 1, -1, dtype=np.int64)
+        name[labels[named[::-1]]] = named[::-1]
+        sat = np.flatnonzero(satellite & (labels >= 0))
+        out[sat] = -3 - name[labels[sat]]
         return out
 
-    t_on = np.asarray(t_on, dtype=float)
     if t_on.size == 0:
         return 0.0
-    return float(np.mean(predecessor(labels_a) != predecessor(labels_b)))
+    return float(np.mean(assignment(labels_a, satellite_a) != assignment(labels_b, satellite_b)))
 
 
 # --------------------------------------------------------------------------- the sequence
@@ -180,6 +196,10 @@ class _Problem:
     by_time: np.ndarray  # detection indices in time order
     rank: np.ndarray  # (x, line) rank of each detection's sensor
     reach_s: np.ndarray  # per detection: the longest feasible link out of its sensor, s
+    satellite_s: np.ndarray  # per detection: how far in time its satellites may lie, s
+    window_s: float
+    stride_s: float  # window_s - overlap_s
+    max_satellite_s: float
     span: tuple[float, float]  # first and last t_on
     grid: pd.DataFrame
 
@@ -198,14 +218,35 @@ class _State:
     next_id: int
 
     def open_state(self, p: _Problem, commit: float) -> tuple:
-        """What the next windows see of the past: the heads, their tracks' recent chain
-        detections, the detections up to ``commit`` left open (behind a later detection of
-        their own track), and the next track id."""
+        """What the next windows see of the past, identity-free: the heads, their tracks'
+        recent chain detections, the detections up to ``commit`` left open (behind a later
+        detection of their own track), the chain detections decided shortly before
+        ``commit`` with each one's first such detection of its track (the satellites' and
+        the null densities' reach), and the next track id."""
         stop = int(np.searchsorted(p.t_sorted, commit, side="right"))
         rows = p.by_time[self.first_open : stop]
         left = np.sort(rows[~self.committed[rows]])
-        return self.heads.copy(), self.recent[self.labels[self.heads]], left, self.next_id
+        since = commit - p.stride_s - p.max_satellite_s
+        near = p.by_time[int(np.searchsorted(p.t_sorted, since, side="left")) : stop]
+        near = np.sort(near[self.committed[near] & (self.chain_labels()[near] >= 0)])
+        _, first, inverse = np.unique(self.labels[near], return_index=True, return_inverse=True)
+        heads = self.heads.copy()
+        return (
+            heads,
+            self.recent[self.labels[heads]],
+            left,
+            near,
+            near[first][inverse],
+            self.next_id,
+        )
 
+    def chain_labels(self) -> np.ndarray:
+        """``labels`` with the satellites left out (what track states are made from)."""
+        return np.where(self.satellite, -1, self.labels)
+
+
+LOOKAHEAD_QUANTILE = 0.9
+"""Quantile of the carried tracks' silences that a window looks ahead of its commit time."""
 
 HISTORY = 8
 """Committed chain detections of a carried track from which its state is predicted: enough
@@ -227,6 +268,8 @@ def _problem(detections, layout, model, solver, max_skip, n_passes, window_s, ov
     order = np.lexsort((layout.line, layout.x_m))
     sensor_rank = np.empty(layout.n_sensors, dtype=np.int64)
     sensor_rank[order] = np.arange(layout.n_sensors)
+    speed = local_speed(features, v_min_mps=model.v_min_mps, v_max_mps=model.v_max_mps)
+    satellite = satellites.reach_s(model, features, layout, speed)
     span = (float(t.min()), float(t.max())) if t.size else (0.0, 0.0)
     return _Problem(
         features=features,
@@ -235,12 +278,16 @@ def _problem(detections, layout, model, solver, max_skip, n_passes, window_s, ov
         solver=solver,
         max_skip=max_skip,
         n_passes=n_passes,
-        speed=local_speed(features, v_min_mps=model.v_min_mps, v_max_mps=model.v_max_mps),
+        speed=speed,
         t=t,
         t_sorted=t[by_time],
         by_time=by_time,
         rank=sensor_rank[sensor],
         reach_s=reach[sensor],
+        satellite_s=satellite,
+        window_s=float(window_s),
+        stride_s=float(window_s) - float(overlap_s),
+        max_satellite_s=float(satellite.max(initial=0.0)),
         span=span,
         grid=window_grid(*span, window_s, overlap_s, origin_s),
     )
@@ -270,24 +317,6 @@ def _initial_state(p: _Problem, k: int) -> _State:
     )
 
 
-class _Rows:
-    """A :class:`flowtrack.graph.LinkPredictor` read through an index: detection ``i`` of
-    the window is row ``index[i]`` of the predictor's detections."""
-
-    def __init__(self, predictor, index: np.ndarray):
-        self.predictor, self.index = predictor, index
-        self.speed_mps = predictor.speed_mps[index]
-
-    def travel(self, source, dx_m):
-        return self.predictor.travel(self.index[source], dx_m)
-
-    def lane_prob(self, source):
-        return self.predictor.lane_prob(self.index[source])
-
-    def signature(self, source, target, same_line):
-        return self.predictor.signature(self.index[source], self.index[target], same_line)
-
-
 def _solve_window(p: _Problem, state: _State, k: int) -> dict:
     """Solve window ``k`` from ``state`` and commit its decisions into ``state``.
 
@@ -295,7 +324,8 @@ def _solve_window(p: _Problem, state: _State, k: int) -> dict:
     """
     w = p.grid.iloc[k]
     last = k == len(p.grid) - 1
-    hi = int(np.searchsorted(p.t_sorted, w["end"], side="right")) if not last else p.t.size
+    end = p.span[1] if last else _window_end(p, state, float(w["end"]), float(w["commit"]))
+    hi = int(np.searchsorted(p.t_sorted, end, side="right")) if not last else p.t.size
     span_rows = p.by_time[state.first_open : hi]
     open_ = ~state.committed[span_rows]
     free = np.sort(span_rows[open_])
@@ -313,33 +343,26 @@ def _solve_window(p: _Problem, state: _State, k: int) -> dict:
         state.heads = heads[p.t[heads] + p.reach_s[heads] >= p.t[free].min()]
     record.update(free=int(free.size), carried=int(state.heads.size))
     if free.size == 0:
-        return {**record, "edges": 0, "tracks": 0, "passes": 0, "build_s": 0.0, "solve_s": 0.0}
+        record.update(neighbours=0, edges=0, tracks=0, passes=0, build_s=0.0, solve_s=0.0)
+        return record
 
     rows = np.concatenate([state.heads, free])
     order = np.argsort(rows, kind="stable")
     rows = rows[order]
     carried = np.flatnonzero(order < state.heads.size)
-    # The carried tracks' recent chain detections give their state to the track predictor.
-    history = state.recent[state.labels[state.heads]].ravel()
-    history = np.setdiff1d(history[history >= 0], rows)
-    context = np.concatenate([history, rows])
-    context_features = p.features.iloc[context].reset_index(drop=True)
-    in_window = np.arange(history.size, context.size)
-    offset = state.next_id
-
-    def track_predictor(chain):
-        # Window tracks through a head take the head's identity, the others new numbers.
-        identity = _identities(chain, carried, state.labels[rows[carried]], offset)
-        labels = np.concatenate([state.labels[history], np.where(chain >= 0, identity[chain], -1)])
-        predictor = TrackPredictor(
-            context_features, p.layout, p.model, labels, speed_mps=p.speed[context]
-        )
-        return _Rows(predictor, in_window)
-
-    features = context_features.iloc[in_window].reset_index(drop=True)
-    end = p.span[1] if last else min(float(w["end"]), p.span[1])
+    around = np.unique(np.concatenate([_neighbours(p, state, rows, free, hi), rows]))
+    nodes = np.searchsorted(around, rows)
+    context = Context(
+        features=p.features.iloc[around].reset_index(drop=True),
+        nodes=nodes,
+        labels=state.chain_labels()[around],
+        carried_labels=state.labels[rows[carried]],
+        next_id=state.next_id,
+        speed_mps=p.speed[around],
+    )
+    end = min(end, p.span[1])
     found = solve_passes(
-        features,
+        context.features.iloc[nodes].reset_index(drop=True),
         p.layout,
         p.model,
         solver=p.solver,
@@ -347,63 +370,77 @@ def _solve_window(p: _Problem, state: _State, k: int) -> dict:
         window=(p.span[0], end),
         n_passes=p.n_passes,
         carried=carried,
-        prior=DetectionPrior(features, p.layout, p.model, speed_mps=p.speed[rows]),
-        track_predictor=track_predictor,
+        context=context,
     )
-    _commit(p, state, rows, found, carried, float(w["commit"]), k)
-    return {
-        **record,
-        "edges": found.graph.n_edges,
-        "tracks": found.solution.n_tracks,
-        "passes": len(found.passes),
-        "build_s": float(found.passes["build_s"].sum()),
-        "solve_s": float(found.passes["solve_s"].sum()),
-    }
+    _commit(p, state, rows, found, float(w["commit"]), k)
+    record.update(
+        neighbours=int(around.size - rows.size),
+        edges=found.graph.n_edges,
+        tracks=found.solution.n_tracks,
+        passes=len(found.passes),
+        build_s=float(found.passes["build_s"].sum()),
+        solve_s=float(found.passes["solve_s"].sum()),
+    )
+    return record
 
 
-def _identities(local, carried, carried_ids, next_id: int) -> np.ndarray:
-    """Global id of each local track: a carried detection's track keeps its id, the others
-    are numbered from ``next_id`` in local order."""
-    n_local = int(local.max(initial=-1)) + 1
-    identity = np.full(n_local, -1, dtype=np.int64)
-    identity[local[carried]] = carried_ids
-    new = np.flatnonzero(identity < 0)
-    identity[new] = next_id + np.arange(new.size)
-    return identity
+def _window_end(p: _Problem, state: _State, end: float, commit: float) -> float:
+    """The window's end: the grid's, later where vehicles wait. Stopped vehicles leave no
+    detections, and which of them restarts first decides the links of a whole queue: the
+    look-ahead after the commit time is stretched to the :data:`LOOKAHEAD_QUANTILE` of how
+    long the carried tracks (that can still go on) have been silent, at most ``window_s``."""
+    heads = state.heads[p.t[state.heads] + p.reach_s[state.heads] >= commit - p.stride_s]
+    if heads.size == 0:
+        return end
+    silent = np.quantile(commit - p.stride_s - p.t[heads], LOOKAHEAD_QUANTILE)
+    return float(np.clip(commit + silent, end, commit + p.window_s))
 
 
-def _commit(p: _Problem, state: _State, rows, found, carried, commit: float, k: int) -> None:
-    """Give the window's tracks their identities and fix what lies before ``commit``."""
-    chain, labels = found.chain.astype(np.int64), found.labels.astype(np.int64)
-    identity = _identities(labels, carried, state.labels[rows[carried]], state.next_id)
-    state.next_id += int(np.sum(identity >= state.next_id))
+def _neighbours(p: _Problem, state: _State, rows, free, hi: int) -> np.ndarray:
+    """The detections a window's scores read besides its own: the carried tracks' recent
+    chain detections (their state), and the decided detections before it and the open ones
+    after it that a detection of the window could be a satellite of (the null densities and
+    the satellites reach that far)."""
+    history = state.recent[state.labels[state.heads]].ravel()
+    t_first, t_last = p.t[free].min(), p.t[rows].max()
+    lo = int(np.searchsorted(p.t_sorted, t_first - p.max_satellite_s, side="left"))
+    before = p.by_time[lo : state.first_open]
+    before = before[state.committed[before] & (p.t[before] + p.satellite_s[before] >= t_first)]
+    stop = int(np.searchsorted(p.t_sorted, t_last + p.max_satellite_s, side="right"))
+    after = p.by_time[hi:stop]
+    after = after[p.t[after] - p.satellite_s[after] <= t_last]
+    return np.concatenate([history[history >= 0], before, after])
 
+
+def _commit(p: _Problem, state: _State, rows, found, commit: float, k: int) -> None:
+    """Fix what the window decided up to ``commit``."""
+    labels = found.labels.astype(np.int64)
     t = p.t[rows]
-    tracked = np.flatnonzero(chain >= 0)
-    # Each track's chain in (x, line) order; it is committed up to its first late detection.
-    link = tracked[np.lexsort((p.rank[rows[tracked]], chain[tracked]))]
+    # The chains (satellites aside) in (x, line) order; a chain is committed up to its
+    # first late detection.
+    tracked = np.flatnonzero((labels >= 0) & ~found.satellite)
+    link = tracked[np.lexsort((p.rank[rows[tracked]], labels[tracked]))]
     is_late = t[link] > commit
     late = np.cumsum(is_late)
-    group_start = np.r_[True, chain[link][1:] != chain[link][:-1]]
+    group_start = np.r_[True, labels[link][1:] != labels[link][:-1]][: link.size]
     late_before_group = np.maximum.accumulate(np.where(group_start, late - is_late, 0))
     done = link[late == late_before_group]
     # A satellite is committed with its track once the track has a committed identity.
-    known = np.zeros(identity.size, dtype=bool)
-    known[labels[done]] = True
     sat = np.flatnonzero(found.satellite & (t <= commit) & (labels >= 0))
-    sat = sat[known[labels[sat]]]
+    sat = sat[(labels[sat] < state.next_id) | np.isin(labels[sat], labels[done])]
     false = np.flatnonzero((labels < 0) & (t <= commit))
     assigned = np.concatenate([done, sat])
-    state.labels[rows[assigned]] = identity[labels[assigned]]
+    state.labels[rows[assigned]] = labels[assigned]
     state.satellite[rows[sat]] = True
     decided = np.concatenate([rows[assigned], rows[false]])
     decided = decided[~state.committed[decided]]  # the heads were decided before
     state.committed[decided] = True
     state.when[decided] = k
+    state.next_id += found.n_new
     # The head of a track is its last committed chain detection; keep its recent ones.
-    is_last = np.r_[chain[done][1:] != chain[done][:-1], True][: done.size]
+    is_last = np.r_[labels[done][1:] != labels[done][:-1], True][: done.size]
     state.heads = np.sort(rows[done[is_last]])
-    _remember(state, rows[done], identity[labels[done]])
+    _remember(state, rows[done], labels[done])
 
 
 def _remember(state: _State, rows: np.ndarray, ids: np.ndarray) -> None:
@@ -483,9 +520,9 @@ def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict]]:
         if progress is not None:
             progress(k + 1, total)
         ours, theirs = state.open_state(p, float(p.grid["commit"].iloc[k])), snapshots[k - half]
-        if all(np.array_equal(a, b) for a, b in zip(ours[:3], theirs[:3], strict=True)):
-            # From here on the worker saw what this process would see: take its decisions.
-            _splice(state, ours[0], labels, satellite, when, k, theirs[3], next_id)
+        same = all(np.array_equal(a, b) for a, b in zip(ours[:5], theirs[:5], strict=True))
+        # From here on the worker saw what this process would see: take its decisions.
+        if same and _splice(state, ours, labels, satellite, when, k, theirs[5], next_id):
             records.extend(spec[k + 1 - half :])
             break
     if progress is not None:
@@ -493,29 +530,36 @@ def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict]]:
     return state, records
 
 
-def _splice(
-    state: _State, heads, labels, satellite, when, k: int, their_next: int, their_end: int
-) -> None:
-    """Take over what the worker committed after window ``k``.
+def _splice(state: _State, ours, labels, satellite, when, k: int, their_next, their_end) -> bool:
+    """Take over what the worker committed after window ``k``; False if it cannot be.
 
-    A worker track through a head takes the head's identity. The worker numbered the tracks
-    it started after ``k`` from ``their_next`` in the order this process would have (same
-    windows, same decisions), so they are shifted to start at this process's next id.
+    A worker track that goes on from a track decided by window ``k`` (through a head, or a
+    satellite of a detection decided shortly before) takes that track's identity here. The
+    worker numbered the tracks it started after ``k`` from ``their_next`` in the order this
+    process would have (same windows, same decisions), so they are shifted to start at this
+    process's next id.
     """
     later = np.flatnonzero(when > k)
-    out = labels[later]
+    out = labels[later].copy()
+    old, new = (out >= 0) & (out < their_next), out >= their_next
+    known = np.concatenate([ours[0], ours[3]])  # heads, chain detections decided shortly before
+    keys = labels[known]
+    order = np.argsort(keys, kind="stable")
+    if old.any():
+        if keys.size == 0:
+            return False
+        pos = np.minimum(np.searchsorted(keys[order], out[old]), keys.size - 1)
+        if np.any(keys[order][pos] != out[old]):
+            return False
+        out[old] = state.labels[known[order[pos]]]
     shift = state.next_id - their_next
-    out = np.where(out >= their_next, out + shift, out)
-    through = (out >= 0) & (out < their_next)
-    theirs = labels[heads]
-    order = np.argsort(theirs)
-    pos = np.searchsorted(theirs[order], out[through])
-    out[through] = state.labels[heads[order[pos]]]
+    out[new] += shift
     state.labels[later] = out
     state.satellite[later] = satellite[later]
     state.committed[later] = True
     state.when[later] = when[later]
     state.next_id = their_end + shift
+    return True
 
 
 # --------------------------------------------------------------------------- the estimator
@@ -616,8 +660,7 @@ class WindowedFlowTracker:
             detections,
             layout,
             self.model or LinkModel(),
-            # Resolved once: probing every backend costs milliseconds per window.
-            self.solver or next(iter(installed_solvers()), None),
+            self.solver,
             int(self.max_skip),
             int(self.n_passes),
             self.window_s,
