@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pandas as pd
 
-from flowtrack import satellites
+from flowtrack import clocks, satellites
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features
 from flowtrack.graph import build_graph, track_labels, track_scores
@@ -56,6 +56,10 @@ class FlowTracker:
     n_passes : int
         Solves at most, the first from bare detections, the others re-costed from the
         previous pass's tracks. Default 3; 1 turns re-weighting off.
+    calibrate_clocks : bool
+        After each pass, estimate every sensor's clock offset from the tracks
+        (:mod:`flowtrack.clocks`) and remove it from the detection times of the next pass and
+        of the result. Default True.
 
     Attributes
     ----------
@@ -67,7 +71,10 @@ class FlowTracker:
         Cost of the optimum, nats (``−`` the log-likelihood ratio of the tracks against all
         detections being false).
     features_ : DataFrame
-        :func:`flowtrack.features.detection_features` of the detections.
+        :func:`flowtrack.features.detection_features` of the detections, times corrected by
+        ``clock_offsets_``.
+    clock_offsets_ : float array (n_sensors,)
+        Estimated clock offset of each sensor, s (0 where not estimated or not significant).
     graph_ : FlowGraph
     solution_ : FlowSolution
     build_time_s_, solve_time_s_ : float
@@ -89,12 +96,14 @@ class FlowTracker:
         max_skip: int = 3,
         window: tuple[float, float] | None = None,
         n_passes: int = 3,
+        calibrate_clocks: bool = True,
     ):
         self.model = model
         self.solver = solver
         self.max_skip = max_skip
         self.window = window
         self.n_passes = n_passes
+        self.calibrate_clocks = calibrate_clocks
 
     def fit(self, detections: pd.DataFrame, layout: Layout | pd.DataFrame) -> FlowTracker:
         """Track the detections.
@@ -114,7 +123,9 @@ class FlowTracker:
             layout = Layout.from_frame(layout)
         model = self.model or LinkModel()
         start = time.perf_counter()
-        self.features_ = detection_features(detections, layout, model.effective_length_m)
+        raw = detection_features(detections, layout, model.effective_length_m)
+        self.features_ = raw
+        self.clock_offsets_ = np.zeros(layout.n_sensors)
         features_s = time.perf_counter() - start
         predictor, chain, rows = None, None, []
         for _ in range(max(int(self.n_passes), 1)):
@@ -143,6 +154,9 @@ class FlowTracker:
                 }
             )
             chain, self.graph_, self.solution_ = new, graph, solution
+            if self.calibrate_clocks:
+                self.clock_offsets_ = clocks.estimate_offsets(raw, chain, layout.n_sensors)
+                self.features_ = clocks.corrected_features(raw, self.clock_offsets_)
             predictor = TrackPredictor(self.features_, layout, model, chain)
             labels = self._absorb(model, layout, predictor, graph, solution, chain)
             if changed == 0:

@@ -1,0 +1,52 @@
+"""Per-sensor clock offsets estimated from tracks (flowtrack.clocks)."""
+
+import numpy as np
+import pytest
+
+from flowtrack import clocks
+from flowtrack.flow import FlowTracker
+from flowtrack.layout import Layout
+from flowtrack.simulate import simulate
+
+
+@pytest.fixture(scope="module")
+def case_with_a_bad_clock():
+    """Two minutes of free traffic on 300 m, clocks perfect but one sensor 150 ms ahead."""
+    sim = simulate(
+        scenario="free",
+        duration_s=120.0,
+        seed=5,
+        road={"length_m": 300.0},
+        sensing={"clock_sd_s": 0.0, "clock_outlier_rate": 0.0},
+    )
+    layout = Layout.from_frame(sim.sensors)
+    bad = int(np.flatnonzero(layout.line == 1)[6])
+    detections = sim.detections.copy()
+    at_bad = layout.index_of(detections["sensor_id"].to_numpy()) == bad
+    detections.loc[at_bad, ["t_on", "t_off"]] += 0.15
+    return detections, layout, bad
+
+
+def test_an_outlier_clock_is_found_and_removed(case_with_a_bad_clock):
+    detections, layout, bad = case_with_a_bad_clock
+    tracker = FlowTracker().fit(detections, layout)
+    offsets = tracker.clock_offsets_
+    assert offsets[bad] == pytest.approx(0.15, abs=0.02)
+    others = np.delete(offsets, bad)
+    # Two minutes of data leave a few tens of ms of noise on the others, well below 150 ms.
+    assert np.abs(others).max() < 0.07
+    assert np.median(np.abs(others)) < 0.02
+    # The result's times are corrected: the bad sensor's detections moved back.
+    at_bad = tracker.features_["sensor"].to_numpy() == bad
+    shift = detections["t_on"].to_numpy()[at_bad] - tracker.features_["t_on"].to_numpy()[at_bad]
+    np.testing.assert_allclose(shift, offsets[bad])
+
+
+def test_no_tracks_no_offsets(case_with_a_bad_clock):
+    detections, layout, _ = case_with_a_bad_clock
+    tracker = FlowTracker(n_passes=1, calibrate_clocks=False).fit(detections, layout)
+    offsets = clocks.estimate_offsets(
+        tracker.features_, np.full(len(detections), -1), layout.n_sensors
+    )
+    assert not offsets.any()
+    assert not tracker.clock_offsets_.any()
