@@ -23,7 +23,7 @@ from flowtrack.graph import DetectionPrior
 from flowtrack.layout import Layout
 from flowtrack.tracks import DETECTION_LEAD_M, SMOOTHING_Q, track_lanes
 
-LANE_CONFIDENCE = 0.98
+LANE_CONFIDENCE = 0.999
 """Probability given to a track's own lane at a source; the rest is shared by the others."""
 
 OCCUPANCY_MEMORY = 4
