@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from flowtrack import satellites
+from flowtrack import clocks, satellites
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features
 from flowtrack.graph import (
@@ -98,6 +98,7 @@ class Passes:
     satellite: np.ndarray
     n_new: int
     passes: pd.DataFrame
+    clock_offsets: np.ndarray
 
 
 def solve_passes(
@@ -111,6 +112,7 @@ def solve_passes(
     n_passes: int = 3,
     carried: np.ndarray | None = None,
     context: Context | None = None,
+    calibrate_clocks: bool = True,
 ) -> Passes:
     """The iterative re-weighting over one set of detections, then the satellites.
 
@@ -125,12 +127,17 @@ def solve_passes(
         in their tracks (never attached elsewhere as satellites, never dissolved).
     context : Context, optional
         The detections around them; none if omitted.
+    calibrate_clocks : bool
+        After each pass, estimate the sensors' clock offsets from the chains of all the
+        detections (:mod:`flowtrack.clocks`) and remove them from the times of the next
+        pass. The offsets are returned; the features given are never changed.
     """
     n = len(features)
     carried = np.zeros(0, dtype=np.int64) if carried is None else np.asarray(carried)
     if context is None:
         context = Context(features, np.arange(n), np.full(n, -1), np.zeros(0, int), 0, None)
-    nodes, around = context.nodes, context.features
+    nodes, raw = context.nodes, context.features
+    around, offsets = raw, np.zeros(layout.n_sensors)
     prior = DetectionPrior(around, layout, model, context.speed_mps)
     predictor, chain, labels, rows = prior, None, None, []
     for _ in range(max(int(n_passes), 1)):
@@ -167,6 +174,10 @@ def solve_passes(
         identity[fresh] = context.next_id + np.arange(fresh.size)
         labels = context.labels.copy()
         labels[nodes] = np.where(chain >= 0, identity[chain], -1)
+        if calibrate_clocks:
+            offsets = clocks.estimate_offsets(raw, labels, layout.n_sensors)
+            around = clocks.corrected_features(raw, offsets)
+            features = around.iloc[nodes].reset_index(drop=True)
         predictor = TrackPredictor(around, layout, model, labels, speed_mps=prior.speed_mps)
         scores = track_scores(graph, solution.flow, chain)
         scores.index = identity[scores.index.to_numpy()]
@@ -183,6 +194,7 @@ def solve_passes(
         satellite[nodes],
         int(fresh.size),
         pd.DataFrame(rows),
+        offsets,
     )
 
 
@@ -242,6 +254,10 @@ class FlowTracker:
     n_passes : int
         Solves at most, the first from bare detections, the others re-costed from the
         previous pass's tracks. Default 3; 1 turns re-weighting off.
+    calibrate_clocks : bool
+        After each pass, estimate every sensor's clock offset from the tracks
+        (:mod:`flowtrack.clocks`) and remove it from the detection times of the next pass and
+        of the result. Default True.
 
     Attributes
     ----------
@@ -253,7 +269,10 @@ class FlowTracker:
         Cost of the optimum, nats (``−`` the log-likelihood ratio of the tracks against all
         detections being false).
     features_ : DataFrame
-        :func:`flowtrack.features.detection_features` of the detections.
+        :func:`flowtrack.features.detection_features` of the detections, times corrected by
+        ``clock_offsets_``.
+    clock_offsets_ : float array (n_sensors,)
+        Estimated clock offset of each sensor, s (0 where not estimated or not significant).
     graph_ : FlowGraph
     solution_ : FlowSolution
     build_time_s_, solve_time_s_ : float
@@ -275,12 +294,14 @@ class FlowTracker:
         max_skip: int = 3,
         window: tuple[float, float] | None = None,
         n_passes: int = 3,
+        calibrate_clocks: bool = True,
     ):
         self.model = model
         self.solver = solver
         self.max_skip = max_skip
         self.window = window
         self.n_passes = n_passes
+        self.calibrate_clocks = calibrate_clocks
 
     def fit(self, detections: pd.DataFrame, layout: Layout | pd.DataFrame) -> FlowTracker:
         """Track the detections.
@@ -300,16 +321,19 @@ class FlowTracker:
             layout = Layout.from_frame(layout)
         model = self.model or LinkModel()
         start = time.perf_counter()
-        self.features_ = detection_features(detections, layout, model.effective_length_m)
+        raw = detection_features(detections, layout, model.effective_length_m)
+        self.features_ = raw
+        self.clock_offsets_ = np.zeros(layout.n_sensors)
         features_s = time.perf_counter() - start
         found = solve_passes(
-            self.features_,
+            raw,
             layout,
             model,
             solver=self.solver,
             max_skip=self.max_skip,
             window=self.window,
             n_passes=self.n_passes,
+            calibrate_clocks=self.calibrate_clocks,
         )
         self.graph_, self.solution_, self.passes_ = found.graph, found.solution, found.passes
         self.labels_, self.chain_labels_, self.satellite_ = (
@@ -317,6 +341,8 @@ class FlowTracker:
             found.chain.astype(np.int32),
             found.satellite,
         )
+        self.clock_offsets_ = found.clock_offsets
+        self.features_ = clocks.corrected_features(raw, self.clock_offsets_)
         self.build_time_s_ = features_s + float(self.passes_["build_s"].sum())
         self.solve_time_s_ = float(self.passes_["solve_s"].sum())
         self.n_tracks_ = int(np.unique(self.labels_[self.labels_ >= 0]).size)
