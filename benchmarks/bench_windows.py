@@ -145,7 +145,7 @@ def run_scaling(folder: str, size: float) -> dict:
     }
 
 
-def run_shift(folder: str) -> dict:
+def run_shift(folder: str, n_passes: int) -> dict:
     """Two grids half a window apart, and one window over everything."""
     from flowtrack import io
     from flowtrack.windows import WINDOW_S, WindowedFlowTracker, assignment_changes
@@ -153,16 +153,22 @@ def run_shift(folder: str) -> dict:
     sensors = io.read_sensors(Path(folder) / "sensors.csv")
     detections = io.read_detections(Path(folder) / "detections.csv", sensors)
     t = detections["t_on"].to_numpy()
-    base = WindowedFlowTracker().fit(detections, sensors)
-    shifted = WindowedFlowTracker(origin_s=float(t.min()) + WINDOW_S / 2).fit(detections, sensors)
-    whole = WindowedFlowTracker(window_s=1e7).fit(detections, sensors)
+    base = WindowedFlowTracker(n_passes=n_passes).fit(detections, sensors)
+    shifted = WindowedFlowTracker(n_passes=n_passes, origin_s=float(t.min()) + WINDOW_S / 2)
+    shifted.fit(detections, sensors)
+    whole = WindowedFlowTracker(n_passes=n_passes, window_s=1e7).fit(detections, sensors)
+
+    def changed(a, b):
+        return assignment_changes(a.labels_, b.labels_, t, a.satellite_, b.satellite_)
+
     return {
         "case": Path(folder).name,
+        "n_passes": n_passes,
         "detections": len(detections),
         "windows": len(base.windows_),
-        "shift_changed": assignment_changes(base.labels_, shifted.labels_, t),
-        "base_vs_global": assignment_changes(base.labels_, whole.labels_, t),
-        "shifted_vs_global": assignment_changes(shifted.labels_, whole.labels_, t),
+        "shift_changed": changed(base, shifted),
+        "base_vs_global": changed(base, whole),
+        "shifted_vs_global": changed(shifted, whole),
         "windowed_s": base.timings_["features"] + base.timings_["windows"],
         "global_s": whole.timings_["features"] + whole.timings_["windows"],
     }
@@ -193,7 +199,7 @@ def main(argv=None) -> int:
         elif kind == "scaling":
             row = run_scaling(rest[0], float(rest[1]))
         else:
-            row = run_shift(rest[0])
+            row = run_shift(rest[0], int(rest[1]))
         print(json.dumps(row))
         return 0
 
@@ -252,14 +258,18 @@ def main(argv=None) -> int:
         print(f"log-log slope (>= 1e4 detections): {slope}")
         payload["scaling"] = {"rows": rows, "slope_from_1e4": slope}
     if "shift" in args.only:
-        row = _child("shift", ensure_case(args.data, "stopgo-10min"))
-        print(
-            f"grid shift on {row['case']} ({row['detections']} det, {row['windows']} windows): "
-            f"{100 * row['shift_changed']:.3f} % changed; vs one window over all: "
-            f"{100 * row['base_vs_global']:.3f} % / {100 * row['shifted_vs_global']:.3f} %",
-            flush=True,
-        )
-        payload["shift"] = row
+        rows = []
+        for n_passes in (1, 3):
+            row = _child("shift", ensure_case(args.data, "stopgo-10min"), n_passes)
+            rows.append(row)
+            print(
+                f"grid shift on {row['case']} ({row['detections']} det, {row['windows']} "
+                f"windows, {n_passes} passes): {100 * row['shift_changed']:.3f} % changed; "
+                f"vs one window over all: {100 * row['base_vs_global']:.3f} % / "
+                f"{100 * row['shifted_vs_global']:.3f} %",
+                flush=True,
+            )
+        payload["shift"] = rows
     write_json(args.output, payload)
     print(f"wrote {args.output}")
     return 0

@@ -63,7 +63,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from flowtrack import costs, satellites
+from flowtrack import clocks, costs, satellites
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features, local_speed
 from flowtrack.flow import Context, solve_passes
@@ -190,6 +190,7 @@ class _Problem:
     solver: str | None
     max_skip: int
     n_passes: int
+    calibrate_clocks: bool
     speed: np.ndarray  # local speed of every detection, m/s
     t: np.ndarray  # t_on of every detection, s
     t_sorted: np.ndarray  # t_on in time order
@@ -254,7 +255,9 @@ for the Kalman speed to forget its prior, the occupancy mean, the last strength 
 and the lane vote (:class:`flowtrack.predictors.TrackPredictor`)."""
 
 
-def _problem(detections, layout, model, solver, max_skip, n_passes, window_s, overlap_s, origin_s):
+def _problem(
+    detections, layout, model, solver, max_skip, n_passes, calibrate, window_s, overlap_s, origin_s
+):
     features = detection_features(detections, layout, model.effective_length_m)
     features = features.reset_index(drop=True)
     t = features["t_on"].to_numpy(dtype=float)
@@ -278,6 +281,7 @@ def _problem(detections, layout, model, solver, max_skip, n_passes, window_s, ov
         solver=solver,
         max_skip=max_skip,
         n_passes=n_passes,
+        calibrate_clocks=calibrate,
         speed=speed,
         t=t,
         t_sorted=t[by_time],
@@ -371,6 +375,7 @@ def _solve_window(p: _Problem, state: _State, k: int) -> dict:
         n_passes=p.n_passes,
         carried=carried,
         context=context,
+        calibrate_clocks=p.calibrate_clocks,
     )
     _commit(p, state, rows, found, float(w["commit"]), k)
     record.update(
@@ -584,6 +589,10 @@ class WindowedFlowTracker:
     n_passes : int
         Solves per window at most: the iterative re-weighting of
         :class:`flowtrack.flow.FlowTracker`. Default 3.
+    calibrate_clocks : bool
+        Within each window, estimate the sensors' clock offsets from its tracks between
+        passes (:mod:`flowtrack.clocks`); at the end, estimate them from all the tracks and
+        give the result's times corrected. Default True.
     origin_s : float, optional
         Phase of the window grid: a window starts here (s). Default the first ``t_on``.
     n_jobs : int
@@ -601,7 +610,10 @@ class WindowedFlowTracker:
         Detections attached beside their track's chain (:mod:`flowtrack.satellites`).
     n_tracks_ : int
     features_ : DataFrame
-        :func:`flowtrack.features.detection_features` of the detections.
+        :func:`flowtrack.features.detection_features` of the detections, times corrected by
+        ``clock_offsets_``.
+    clock_offsets_ : float array (n_sensors,)
+        Each sensor's clock offset estimated from all the tracks, s (0 if not estimated).
     windows_ : DataFrame
         One row per window: ``window``, ``start``, ``end``, ``commit`` (s), ``free``
         (detections not committed before it), ``carried`` (heads it received), ``edges``,
@@ -623,6 +635,7 @@ class WindowedFlowTracker:
         overlap_s: float = OVERLAP_S,
         max_skip: int = 3,
         n_passes: int = 3,
+        calibrate_clocks: bool = True,
         origin_s: float | None = None,
         n_jobs: int = 1,
         progress=None,
@@ -633,6 +646,7 @@ class WindowedFlowTracker:
         self.overlap_s = overlap_s
         self.max_skip = max_skip
         self.n_passes = n_passes
+        self.calibrate_clocks = calibrate_clocks
         self.origin_s = origin_s
         self.n_jobs = n_jobs
         self.progress = progress
@@ -663,6 +677,7 @@ class WindowedFlowTracker:
             self.solver,
             int(self.max_skip),
             int(self.n_passes),
+            bool(self.calibrate_clocks),
             self.window_s,
             self.overlap_s,
             self.origin_s,
@@ -670,12 +685,16 @@ class WindowedFlowTracker:
         featured = time.perf_counter()
         state, records = _run(p, int(self.n_jobs), self.progress)
         decided = time.perf_counter()
-        self.features_ = p.features
+        self.clock_offsets_ = np.zeros(layout.n_sensors)
+        if self.calibrate_clocks and len(p.features):
+            chains = state.chain_labels()
+            self.clock_offsets_ = clocks.estimate_offsets(p.features, chains, layout.n_sensors)
+        self.features_ = clocks.corrected_features(p.features, self.clock_offsets_)
         self.labels_, self.satellite_ = state.labels, state.satellite
         self.n_tracks_ = int(np.unique(state.labels[state.labels >= 0]).size)
         self.windows_ = pd.DataFrame(records)
         self.result_ = build_result(
-            detections, p.features, state.labels, layout.n_lanes, satellite=state.satellite
+            detections, self.features_, state.labels, layout.n_lanes, satellite=state.satellite
         )
         done = time.perf_counter()
         self.timings_ = {
