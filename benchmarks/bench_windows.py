@@ -7,15 +7,16 @@ of ``--jobs 2`` is counted: the peak of this process plus the worker's):
   sensors) for one hour at the simulator's capacity (demand 2,000 veh/h/lane; the entrance
   lets about 1,850 through), read from CSV, tracked with ``WindowedFlowTracker`` (60 s windows,
   20 s overlap), written as the contract's CSV result: read / features / windows (build and
-  solve, summed over windows) / result tables / write, per-window statistics, peak memory.
-  ``--big`` adds a 4,600 s case of about 1.0 M detections.
+  solve, summed over windows) / result tables / write, per-window statistics, peak memory;
+  and the KM baseline (``solve.tracker("km")``) end to end on the same case. ``--big`` adds
+  a 4,600 s case of about 1.0 M detections.
 - ``scaling``: the first T seconds of the big case, T chosen for 1e3 … 1e6 detections;
   tracking time (features + windows) against detections, and its log-log slope.
 - ``shift``: a medium ``stopgo`` case (10 min, 1.64 km): the grid moved by half a window;
   the share of detections assigned differently (:func:`flowtrack.windows.assignment_changes`)
   between the two grids and against one window over everything.
 
-Cases are simulated into ``--data`` (default /tmp/flowtrack-bench) when absent, never into
+Cases are simulated into ``--data`` (default /tmp/flowtrack-windows) when absent, never into
 the repository. Prints tables and writes ``benchmarks/results/bench_windows.json``.
 Measures, never asserts.
 
@@ -75,6 +76,30 @@ def _peak_mib() -> float:
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     worker = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     return (own + worker) / 1024.0
+
+
+def run_km(folder: str, out: str) -> dict:
+    """The KM baseline end to end on the same case: read, track, write (s)."""
+    from flowtrack import io, solve
+
+    start = time.perf_counter()
+    sensors = io.read_sensors(Path(folder) / "sensors.csv")
+    detections = io.read_detections(Path(folder) / "detections.csv", sensors)
+    read = time.perf_counter()
+    tracker = solve.tracker("km").fit(detections, sensors)
+    fitted = time.perf_counter()
+    io.write_result(out, tracker.result_)
+    written = time.perf_counter()
+    return {
+        "case": Path(folder).name,
+        "method": "km",
+        "detections": len(detections),
+        "read_s": read - start,
+        "fit_s": fitted - read,
+        "write_s": written - fitted,
+        "total_s": written - start,
+        "peak_rss_mib": _peak_mib(),
+    }
 
 
 def run_end_to_end(folder: str, jobs: int, out: str) -> dict:
@@ -184,7 +209,7 @@ def _child(kind: str, *args) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--data", type=Path, default=Path("/tmp/flowtrack-bench"))
+    parser.add_argument("--data", type=Path, default=Path("/tmp/flowtrack-windows"))
     parser.add_argument("--only", nargs="*", default=["hour", "scaling", "shift"])
     parser.add_argument("--jobs", type=int, nargs="*", default=[1, 2])
     parser.add_argument("--big", action="store_true", help="also the 1.0 M-detection case")
@@ -196,6 +221,8 @@ def main(argv=None) -> int:
         kind, *rest = args.one
         if kind == "hour":
             row = run_end_to_end(rest[0], int(rest[1]), rest[2])
+        elif kind == "km":
+            row = run_km(rest[0], rest[1])
         elif kind == "scaling":
             row = run_scaling(rest[0], float(rest[1]))
         else:
@@ -234,6 +261,19 @@ def main(argv=None) -> int:
                         flush=True,
                     )
         payload["end_to_end"] = rows
+        km = []
+        for name in names:
+            folder = ensure_case(args.data, name)
+            row = _child("km", folder, args.data / f"result-{name}-km")
+            row["load_average_1"] = os.getloadavg()[0]
+            km.append(row)
+            print(
+                f"{name:>9} km: {row['detections']:>8} det  read {row['read_s']:5.2f}  fit "
+                f"{row['fit_s']:6.2f}  write {row['write_s']:5.2f}  total {row['total_s']:6.2f} s"
+                f"  peak {row['peak_rss_mib']:6.0f} MiB",
+                flush=True,
+            )
+        payload["km_end_to_end"] = km
     if "scaling" in args.only:
         folder = ensure_case(args.data, "paper-1m")
         rows = [_child("scaling", folder, size) for size in SIZES]

@@ -76,8 +76,8 @@ def track_states(
     tracked = np.flatnonzero(number >= 0)
     if tracked.size == 0:
         return x, P
-    # Tracks of about the same length are padded together: one rectangle for all would
-    # cost (tracks × the longest track) filter steps instead of about the detections.
+    # Tracks of about the same length (within 2×) are padded together: one rectangle for all
+    # would cost (tracks × the longest track) filter steps instead of about the detections.
     length = np.bincount(number[tracked])
     bucket = np.ceil(np.log2(length[number[tracked]])).astype(np.int64)
     t_all = features["t_on"].to_numpy()

@@ -2,8 +2,9 @@ r"""Sliding time windows: the global tracker on recordings of any length.
 
 One min-cost circulation over an hour of a road (a million detections) needs gigabytes and
 grows superlinearly; a window of a minute is solved in tens of milliseconds. The windowed
-tracker solves windows in time order and keeps what one decides as the next one's starting
-point, so that the result is the single global optimum's wherever the decisions are local.
+tracker solves windows in time order, each with the whole of
+:func:`flowtrack.flow.solve_passes` (the passes of the re-weighting, clock calibration,
+satellites), and keeps what one decides as the next one's starting point.
 
 Windows
 -------
@@ -14,43 +15,58 @@ its last detection.
 
 Commit. Window ``k`` commits its decisions up to the middle of its overlap with the next,
 ``c_k = s_k + window_s − overlap_s / 2``; the last window commits everything. What it decides
-after ``c_k`` (the other half of the overlap) is only look-ahead: it is decided again, with
-more data, by the next window. Committing means fixing which track each detection with
-``t_on ≤ c_k`` belongs to, or that it is false, and the links among those detections; a link
-to a later detection is never committed. A track's committed part is the prefix of its chain
-(in the road's ``(x, line)`` order) whose detections all have ``t_on ≤ c_k``: a zero-length
-hop between two lines of one cross-section may go back in time by a few timing sigmas, and a
-detection stays open until the one before it in its track is committed.
+after ``c_k`` is only look-ahead: it is decided again, with more data, by the next window.
+Committing fixes which track each detection with ``t_on ≤ c_k`` belongs to (as a chain
+member or a satellite), or that it is false; a link to a later detection is never
+committed. A track's committed chain is the prefix of its chain (in the road's
+``(x, line)`` order) whose detections all have ``t_on ≤ c_k``: a zero-length hop between
+two lines of one cross-section may go back in time by a few timing sigmas, and a detection
+stays open until the one before it in its chain is committed. A satellite is committed
+with its track's identity.
 
-Carry. Every committed track is carried forward by its *head*, its last committed detection:
-the next window's graph holds the heads and the detections not committed yet, and nothing
-else. A head must go on or exit (:func:`flowtrack.graph.build_graph` ``carried=``): no entry
-into it, no link into it, its links to open detections scored as in the global graph, its exit
-at the usual cost. A head whose track exits in one window is offered again to the next, until
-it is too old to reach any open detection (the largest feasible travel time of a sensor pair,
-``dx / v_min``), so that stopped traffic — a vehicle between two sensors for minutes — is never
-cut. Carried tracks keep their identity; new tracks get new ones.
+Look-ahead. Stopped vehicles leave no detections, and which of a queue's vehicles restarts
+first decides the links of the whole queue: a window's end is moved later than the grid's,
+up to ``c_k + window_s``, to cover the 90th percentile of how long its carried tracks have
+been silent (:data:`LOOKAHEAD_QUANTILE`). In free flow the grid's end stands.
+
+Carry. Every committed track is carried forward by its *head*, its last committed chain
+detection: the next window's graph holds the heads and the detections not committed yet,
+and nothing else. A head must go on or exit (:func:`flowtrack.graph.build_graph`
+``carried=``): no entry into it, no link into it, its exit at the usual cost. A head whose
+track exits in one window is offered again to the next, until it is too old to reach any
+open detection (the largest feasible travel time out of its sensor, ``dx / v_min``), so
+that stopped traffic is never cut by the windows themselves. Carried tracks keep their
+identity; new tracks get new ones.
+
+Neighbours. What a window's scores read reaches beyond its nodes
+(:class:`flowtrack.flow.Context`): a carried track's state comes from its last
+:data:`HISTORY` committed chain detections; the null densities and the satellites of a
+detection involve hosts up to :func:`flowtrack.satellites.reach_s` away in time (over a
+minute for a stopped truck's far-line reading), so the decided detections before the window
+and the open ones after it within that reach are read too, though they are no nodes.
 
 Entries and exits. Every detection's entry is priced against the *data's* start, not the
 window's: a vehicle already on the road at a window's start is a carried track, so a cheap
 start at ``s_k`` would only invite breaking carried tracks at the window edge. Exits are
-priced against the window's end (the data's end for the last window): a track cut by the
-window's end is not a break, which is the look-ahead's only approximation.
+priced against the window's end (the data's end for the last window).
 
-Consequences. A window covering all the data is the single global circulation
-(:class:`flowtrack.flow.FlowTracker`), edge for edge. The speed prior of the link scores
-(:func:`flowtrack.features.local_speed`) is taken once over all the data, so a detection's
-links are scored alike in every window and on every grid. With a ``window_s`` that
-holds a vehicle's interactions and an overlap that looks far enough ahead, moving the grid
-changes few decisions (``benchmarks/bench_windows.py`` measures it).
+Consequences. A window covering all the data is :class:`flowtrack.flow.FlowTracker`,
+label for label (tested). The speed prior (:func:`flowtrack.features.local_speed`) is taken
+once over all the data, so a detection's links are priced alike in every window and on
+every grid. How much moving the grid changes is measured by
+``benchmarks/bench_windows.py``: with one pass the windows stay within the issue's 0.5 %
+on stop-and-go; the default three passes do not converge (a tenth of the detections change
+track from pass to pass) and each window calibrates its own clocks, so there the grid moves
+a few percent of the assignments.
 
-Parallel windows. With ``n_jobs = 2`` the windows are cut into consecutive runs solved by two
-processes at once, the second run starting with nothing carried. Its result is then repaired
-in order: the windows at the start of the second run are solved again with the first run's
-carried heads until the open state (the heads offered to the next window) equals the one the
-second run reached on its own at the same commit time; from there on every later window's
-input, hence its decision, is the same, and its labels are taken over with their track
-identities mapped. The result is identical to the sequential run's (tested).
+Parallel windows. With ``n_jobs = 2`` a forked worker solves the second half of the grid
+speculatively, starting with nothing carried, while this process solves the first half. The
+second half is then solved again in order from the true state until the *open state* — the
+heads, their recent chains, the detections left open, and the partition of the chain
+detections decided within the satellites' reach — equals the worker's at the same commit
+time; from there on every later window's input, hence its decision, is the same, and the
+worker's labels are taken over with their identities mapped. The result is identical to the
+sequential run's (tested).
 """
 
 from __future__ import annotations
