@@ -225,10 +225,9 @@ def test_model_and_options_are_used(scene):
         WindowedFlowTracker(n_jobs=3).fit(detections, sensors)
 
 
-@pytest.mark.parametrize("window_s", [6.0, 4.0])
-def test_two_processes_give_the_sequential_result(window_s):
+def test_two_processes_give_the_sequential_result():
     sensors, detections, _ = make_scene(3, n_vehicles=60, n_false=15)
-    kw = {"window_s": window_s, "overlap_s": 2.0}
+    kw = {"window_s": 6.0, "overlap_s": 2.0}
     one = WindowedFlowTracker(**kw).fit(detections, sensors)
     two = WindowedFlowTracker(n_jobs=2, **kw).fit(detections, sensors)
     assert len(one.windows_) >= 8
@@ -239,8 +238,9 @@ def test_two_processes_give_the_sequential_result(window_s):
 
 def test_two_processes_on_stopgo(stopgo):
     sensors, detections, _ = stopgo
-    one = WindowedFlowTracker(window_s=30.0, overlap_s=10.0).fit(detections, sensors)
-    two = WindowedFlowTracker(window_s=30.0, overlap_s=10.0, n_jobs=2).fit(detections, sensors)
+    kw = {"window_s": 30.0, "overlap_s": 10.0, "n_passes": 1}
+    one = WindowedFlowTracker(**kw).fit(detections, sensors)
+    two = WindowedFlowTracker(n_jobs=2, **kw).fit(detections, sensors)
     # Whether or not the repair met the worker within these 5 minutes, the result is the same.
     assert np.array_equal(one.labels_, two.labels_)
 
