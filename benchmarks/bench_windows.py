@@ -102,7 +102,14 @@ def run_km(folder: str, out: str) -> dict:
     }
 
 
-def run_end_to_end(folder: str, jobs: int, out: str) -> dict:
+VARIANTS = {
+    "default": {},
+    # The windows and the min-cost flow alone: no re-weighting passes, no clock calibration.
+    "one-pass": {"n_passes": 1, "calibrate_clocks": False},
+}
+
+
+def run_end_to_end(folder: str, jobs: int, out: str, variant: str = "default") -> dict:
     """Read, track, write; per-stage wall times (s) and peak memory (MiB)."""
     from flowtrack import io
     from flowtrack.windows import WindowedFlowTracker
@@ -111,7 +118,7 @@ def run_end_to_end(folder: str, jobs: int, out: str) -> dict:
     sensors = io.read_sensors(Path(folder) / "sensors.csv")
     detections = io.read_detections(Path(folder) / "detections.csv", sensors)
     read = time.perf_counter()
-    tracker = WindowedFlowTracker(n_jobs=jobs).fit(detections, sensors)
+    tracker = WindowedFlowTracker(n_jobs=jobs, **VARIANTS[variant]).fit(detections, sensors)
     fitted = time.perf_counter()
     io.write_result(out, tracker.result_)
     written = time.perf_counter()
@@ -119,6 +126,7 @@ def run_end_to_end(folder: str, jobs: int, out: str) -> dict:
     solved = w[w["free"] > 0]
     return {
         "case": Path(folder).name,
+        "variant": variant,
         "jobs": jobs,
         "detections": len(detections),
         "windows": len(w),
@@ -220,7 +228,7 @@ def main(argv=None) -> int:
     if args.one:
         kind, *rest = args.one
         if kind == "hour":
-            row = run_end_to_end(rest[0], int(rest[1]), rest[2])
+            row = run_end_to_end(rest[0], int(rest[1]), rest[2], rest[3])
         elif kind == "km":
             row = run_km(rest[0], rest[1])
         elif kind == "scaling":
@@ -245,14 +253,15 @@ def main(argv=None) -> int:
         names = ["paper-1h", "paper-1m"] if args.big else ["paper-1h"]
         for name in names:
             folder = ensure_case(args.data, name)
-            for jobs in args.jobs:
+            settings = [("default", jobs) for jobs in args.jobs] + [("one-pass", 1)]
+            for variant, jobs in settings:
                 for _ in range(args.repeat):
-                    out = args.data / f"result-{name}-{jobs}"
-                    row = _child("hour", folder, jobs, out)
+                    out = args.data / f"result-{name}-{variant}-{jobs}"
+                    row = _child("hour", folder, jobs, out, variant)
                     row["load_average_1"] = os.getloadavg()[0]
                     rows.append(row)
                     print(
-                        f"{name:>9} jobs {jobs}: {row['detections']:>8} det  read "
+                        f"{name:>9} {variant:>8} jobs {jobs}: {row['detections']:>8} det  read "
                         f"{row['read_s']:5.2f}  features {row['features_s']:5.2f}  windows "
                         f"{row['windows_s']:6.2f} (build {row['build_s']:6.2f} solve "
                         f"{row['solve_s']:6.2f})  result {row['result_s']:5.2f}  write "
