@@ -174,9 +174,9 @@ def test_deterministic(scene):
 
 @pytest.mark.parametrize("n_passes, bound", [(1, 0.005), (3, 0.05)])
 def test_grid_shift_changes_few_assignments_on_stopgo(stopgo, n_passes, bound):
-    # One pass: the windows themselves meet the 0.5 % (0.34 % here). Three passes
+    # One pass: the windows themselves meet the 0.5 % (0.24 % here). Three passes
     # (the default re-weighting, with clock offsets estimated per window between passes) do
-    # not yet: 3.4 % here. Its passes do not converge (about a tenth of the detections
+    # not yet: 2.9 % here. Its passes do not converge (about a tenth of the detections
     # change track from pass to pass on this case, without windows) and each window
     # estimates the clocks from its own minute, so where the windows cut the iteration
     # moves the result, whatever the look-ahead.

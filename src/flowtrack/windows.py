@@ -26,8 +26,9 @@ with its track's identity.
 
 Look-ahead. Stopped vehicles leave no detections, and which of a queue's vehicles restarts
 first decides the links of the whole queue: a window's end is moved later than the grid's,
-up to ``c_k + window_s``, to cover the 90th percentile of how long its carried tracks have
-been silent (:data:`LOOKAHEAD_QUANTILE`). In free flow the grid's end stands.
+up to ``c_k + window_s``, to cover the 99th percentile of how long its carried tracks in
+queues (last seen slower than 10 m/s) have been silent (:data:`LOOKAHEAD_QUANTILE`). In free
+flow the grid's end stands.
 
 Carry. Every committed track is carried forward by its *head*, its last committed chain
 detection: the next window's graph holds the heads and the detections not committed yet,
@@ -85,6 +86,7 @@ from flowtrack.features import detection_features, local_speed
 from flowtrack.flow import Context, solve_passes
 from flowtrack.graph import sensor_pairs
 from flowtrack.layout import Layout
+from flowtrack.predictors import STEADY_SPEED_MPS
 
 WINDOW_S = 60.0
 """Default window length, s."""
@@ -262,8 +264,8 @@ class _State:
         return np.where(self.satellite, -1, self.labels)
 
 
-LOOKAHEAD_QUANTILE = 0.9
-"""Quantile of the carried tracks' silences that a window looks ahead of its commit time."""
+LOOKAHEAD_QUANTILE = 0.99
+"""Quantile of the queued carried tracks' silences a window looks ahead of its commit time."""
 
 HISTORY = 8
 """Committed chain detections of a carried track from which its state is predicted: enough
@@ -409,11 +411,14 @@ def _window_end(p: _Problem, state: _State, end: float, commit: float) -> float:
     """The window's end: the grid's, later where vehicles wait. Stopped vehicles leave no
     detections, and which of them restarts first decides the links of a whole queue: the
     look-ahead after the commit time is stretched to the :data:`LOOKAHEAD_QUANTILE` of how
-    long the carried tracks (that can still go on) have been silent, at most ``window_s``."""
-    heads = state.heads[p.t[state.heads] + p.reach_s[state.heads] >= commit - p.stride_s]
+    long the carried tracks in queues (that can still go on, last seen below
+    :data:`flowtrack.predictors.STEADY_SPEED_MPS`) have been silent, at most ``window_s``."""
+    heads = state.heads
+    since = commit - p.stride_s
+    heads = heads[(p.t[heads] + p.reach_s[heads] >= since) & (p.speed[heads] < STEADY_SPEED_MPS)]
     if heads.size == 0:
         return end
-    silent = np.quantile(commit - p.stride_s - p.t[heads], LOOKAHEAD_QUANTILE)
+    silent = np.quantile(since - p.t[heads], LOOKAHEAD_QUANTILE)
     return float(np.clip(commit + silent, end, commit + p.window_s))
 
 
