@@ -128,9 +128,9 @@ def solve_passes(
     context : Context, optional
         The detections around them; none if omitted.
     calibrate_clocks : bool
-        After each pass, estimate the sensors' clock offsets from the chains of all the
-        detections (:mod:`flowtrack.clocks`) and remove them from the times of the next
-        pass. The offsets are returned; the features given are never changed.
+        After the first pass, estimate the sensors' clock offsets from the chains of all the
+        detections (:mod:`flowtrack.clocks`) and remove them from the times of the later
+        passes. The offsets are returned; the features given are never changed.
     """
     n = len(features)
     carried = np.zeros(0, dtype=np.int64) if carried is None else np.asarray(carried)
@@ -174,7 +174,9 @@ def solve_passes(
         identity[fresh] = context.next_id + np.arange(fresh.size)
         labels = context.labels.copy()
         labels[nodes] = np.where(chain >= 0, identity[chain], -1)
-        if calibrate_clocks:
+        if calibrate_clocks and len(rows) == 1:
+            # Once, from the first pass's chains: later passes would only move the offsets
+            # by their noise, at a fifth of a pass's time each.
             offsets = clocks.estimate_offsets(raw, labels, layout.n_sensors)
             around = clocks.corrected_features(raw, offsets)
             features = around.iloc[nodes].reset_index(drop=True)
@@ -255,9 +257,9 @@ class FlowTracker:
         Solves at most, the first from bare detections, the others re-costed from the
         previous pass's tracks. Default 3; 1 turns re-weighting off.
     calibrate_clocks : bool
-        After each pass, estimate every sensor's clock offset from the tracks
-        (:mod:`flowtrack.clocks`) and remove it from the detection times of the next pass and
-        of the result. Default True.
+        After the first pass, estimate every sensor's clock offset from its tracks
+        (:mod:`flowtrack.clocks`) and remove it from the detection times of the later passes
+        and of the result. Default True.
 
     Attributes
     ----------
