@@ -139,7 +139,7 @@ def solve_passes(
     nodes, raw = context.nodes, context.features
     around, offsets = raw, np.zeros(layout.n_sensors)
     prior = DetectionPrior(around, layout, model, context.speed_mps)
-    predictor, chain, labels, rows = prior, None, None, []
+    predictor, chain, labels, rows, candidates = prior, None, None, [], None
     for _ in range(max(int(n_passes), 1)):
         start = time.perf_counter()
         graph = build_graph(
@@ -151,7 +151,7 @@ def solve_passes(
             predictor=_Nodes(predictor, nodes),
             features=features,
             carried=carried,
-            log_null=detection_null_density(model, around, layout, predictor)[nodes],
+            log_null=detection_null_density(model, around, layout, predictor, candidates)[nodes],
         )
         built = time.perf_counter()
         solution = solve_flow(graph, solver)
@@ -183,9 +183,9 @@ def solve_passes(
         predictor = TrackPredictor(around, layout, model, labels, speed_mps=prior.speed_mps)
         scores = track_scores(graph, solution.flow, chain)
         scores.index = identity[scores.index.to_numpy()]
-        absorbed, satellite = _absorb(
-            model, layout, around, predictor, labels, scores, nodes[carried], nodes
-        )
+        # The next pass's null densities read the same features and predictor.
+        candidates = satellites.candidates(model, around, layout, predictor)
+        absorbed, satellite = _absorb(labels, candidates, scores, nodes[carried], nodes)
         if changed == 0:
             break
     return Passes(
@@ -218,17 +218,9 @@ class _Nodes:
         return self.predictor.signature(self.nodes[source], self.nodes[target], same_line)
 
 
-def _absorb(model, layout, features, predictor, labels, scores, carried, nodes):
+def _absorb(labels, candidates, scores, carried, nodes):
     """Attach split and far-line satellites to the chains (:mod:`flowtrack.satellites`):
     any labelled detection may host, only nodes that are not carried may be attached."""
-    lane = np.argmax(predictor.lane_prob(np.arange(len(labels))), axis=1)
-    candidates = pd.concat(
-        [
-            satellites.split_candidates(model, features),
-            satellites.far_candidates(model, features, layout, predictor.speed_mps, lane),
-        ],
-        ignore_index=True,
-    )
     attachable = np.zeros(len(labels), dtype=bool)
     attachable[nodes] = True
     attachable[carried] = False

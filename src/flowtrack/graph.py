@@ -565,18 +565,19 @@ def _candidate_links(
 
 
 def detection_null_density(
-    model: LinkModel, features: pd.DataFrame, layout: Layout, predictor: LinkPredictor
+    model: LinkModel,
+    features: pd.DataFrame,
+    layout: Layout,
+    predictor: LinkPredictor,
+    candidates: pd.DataFrame | None = None,
 ) -> np.ndarray:
     """Each detection's log density (1/s) as no link's target: false, or the split part or
-    far-line reading of another detection's vehicle (:func:`costs.null_log_density`)."""
-    lane = np.argmax(predictor.lane_prob(np.arange(len(features))), axis=1)
-    candidates = pd.concat(
-        [
-            satellites.split_candidates(model, features),
-            satellites.far_candidates(model, features, layout, predictor.speed_mps, lane),
-        ],
-        ignore_index=True,
-    )
+    far-line reading of another detection's vehicle (:func:`costs.null_log_density`).
+
+    ``candidates`` are :func:`flowtrack.satellites.candidates` of the same ``features`` and
+    ``predictor`` if computed already."""
+    if candidates is None:
+        candidates = satellites.candidates(model, features, layout, predictor)
     return costs.null_log_density(
         model, len(features), candidates["satellite"].to_numpy(), candidates["score"].to_numpy()
     )

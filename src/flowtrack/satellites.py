@@ -122,6 +122,23 @@ def far_candidates(
     return pd.concat([empty, *parts], ignore_index=True) if parts else empty
 
 
+def candidates(model: LinkModel, features: pd.DataFrame, layout: Layout, predictor) -> pd.DataFrame:
+    """Every satellite candidate: :func:`split_candidates` and :func:`far_candidates`, with
+    each host's lane the most probable one of ``predictor`` (a
+    :class:`flowtrack.graph.LinkPredictor` over ``features``' rows).
+
+    Returns ``host``, ``satellite`` and ``score`` (nats, positive ones only).
+    """
+    lane = np.argmax(predictor.lane_prob(np.arange(len(features))), axis=1)
+    return pd.concat(
+        [
+            split_candidates(model, features),
+            far_candidates(model, features, layout, predictor.speed_mps, lane),
+        ],
+        ignore_index=True,
+    )
+
+
 def reach_s(
     model: LinkModel, features: pd.DataFrame, layout: Layout, speed_mps: np.ndarray
 ) -> np.ndarray:
