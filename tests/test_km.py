@@ -170,7 +170,17 @@ def test_fit_is_deterministic_and_follows_scikit_learn_conventions():
     assert tracker.fit(case.detections, case.sensors) is tracker
     again = KMTracker(motion="ca", max_misses=4).fit(case.detections, case.sensors)
     np.testing.assert_array_equal(tracker.labels_, again.labels_)
-    assert set(tracker.timings_) == {"features", "prefilter", "associate", "result", "total"}
+    assert set(tracker.timings_) == {
+        "features",
+        "prefilter",
+        "associate",
+        "result",
+        "total",
+        "build",
+        "solve",
+    }
+    t = tracker.timings_
+    assert t["build"] == t["features"] + t["prefilter"] and t["solve"] == t["associate"]
     tracker.set_params(p_miss=0.1, gate_sigmas=3.0)
     assert tracker.model.p_miss == 0.1 and tracker.gate_sigmas == 3.0
     with pytest.raises(ValueError, match="no parameter"):

@@ -105,3 +105,12 @@ def test_cli_solve_bad_layout_exits_2(case_files, tmp_path, capsys):
     assert code == EXIT_BAD_INPUT
     assert "one_line.csv" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("method", list(solve.METHODS))
+def test_every_method_reports_build_solve_and_total_seconds(case_files, method):
+    case, _, _ = case_files
+    t = solve.tracker(method).fit(case.detections, case.sensors).timings_
+    assert {"build", "solve", "total"} <= set(t)
+    assert min(t["build"], t["solve"]) > 0
+    assert t["build"] + t["solve"] <= t["total"]

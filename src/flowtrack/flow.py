@@ -271,6 +271,9 @@ class FlowTracker:
     solution_ : FlowSolution
     build_time_s_, solve_time_s_ : float
         Wall time to build the graphs (features included) and to solve them, s, all passes.
+    timings_ : dict
+        Wall time (s): ``features``, ``build`` (the graphs, all passes), ``solve`` (the
+        solver, all passes) and ``total``, as :mod:`flowtrack.solve` defines them.
     chain_labels_ : int32 array
         The flow's own labels, before satellites were attached.
     satellite_ : bool array (n_detections,)
@@ -339,6 +342,12 @@ class FlowTracker:
         self.features_ = clocks.corrected_features(raw, self.clock_offsets_)
         self.build_time_s_ = features_s + float(self.passes_["build_s"].sum())
         self.solve_time_s_ = float(self.passes_["solve_s"].sum())
+        self.timings_ = {
+            "features": features_s,
+            "build": float(self.passes_["build_s"].sum()),
+            "solve": self.solve_time_s_,
+            "total": time.perf_counter() - start,
+        }
         self.n_tracks_ = int(np.unique(self.labels_[self.labels_ >= 0]).size)
         self.objective_ = self.solution_.objective
         return self

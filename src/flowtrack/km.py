@@ -177,7 +177,8 @@ class KMTracker:
         Detections dropped by the pre-processing.
     timings_ : dict
         Seconds spent in ``features``, ``prefilter``, ``associate`` (all passes), ``result``,
-        and ``total``.
+        and ``total``; ``build`` (features + prefilter) and ``solve`` (associate) as every
+        estimator reports them (:mod:`flowtrack.solve`).
     """
 
     def __init__(
@@ -260,6 +261,8 @@ class KMTracker:
         self.trajectories_ = self.result_.trajectories
         timings["result"] = time.perf_counter() - clock
         timings["total"] = time.perf_counter() - start
+        timings["build"] = timings["features"] + timings["prefilter"]
+        timings["solve"] = timings["associate"]
         self.timings_ = timings
         return self
 

@@ -4,7 +4,22 @@ A method is a small record naming the estimator class that implements it (import
 when used, so an optional solver's missing dependency never breaks ``import flowtrack``);
 :data:`METHODS` is the registry, in preference order. Every estimator follows the same
 convention: ``Tracker(**options).fit(detections, layout)`` returns itself with ``result_``
-(a :class:`flowtrack.io.Result`) and ``timings_`` (seconds).
+(a :class:`flowtrack.io.Result`) and ``timings_``, a dict of wall times in seconds.
+
+``timings_`` holds at least ``build``, ``solve`` and ``total``, so methods can be compared
+stage by stage (:mod:`flowtrack.compare`); each estimator may add finer keys of its own.
+
+``build``
+    Turning detections into what the method optimises over. Flow: the time-space graphs
+    (graph building and pricing, summed over windows and passes); KM: the detection features
+    and the pre-filter.
+``solve``
+    The optimisation itself. Flow: the min-cost flow solver, summed over windows and passes;
+    KM: the sensor-by-sensor association with its Kalman updates.
+``total``
+    The whole ``fit``, including what neither stage covers (features of the windowed flow,
+    clock calibration, the result tables), so ``build + solve <= total`` up to parallel
+    windows (``n_jobs = 2``, where build and solve add both processes' time).
 """
 
 from __future__ import annotations
