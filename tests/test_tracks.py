@@ -67,6 +67,25 @@ def test_build_result_numbers_smooths_and_reads_lanes(stagger):
     assert (slow["t"].diff().dropna() >= 0).all()
 
 
+def test_satellites_outside_their_chain_take_their_own_tracks_state():
+    sensors, det = _two_lane_case()
+    geo = layout.Layout.from_frame(sensors)
+    feats = features.detection_features(det, geo)
+    labels = det["label"].to_numpy()
+    # The fast vehicle's first cross-section and the slow one's last become satellites: one
+    # before its chain starts, one after it ends, each next to the other track's rows.
+    fast, slow = labels == 0, labels == 1
+    satellite = (fast & (feats["t_on"] == feats["t_on"][fast].min())) | (
+        slow & (feats["t_on"] == feats["t_on"][slow].max())
+    )
+    assert satellite.sum() == 4
+    result = tracks.build_result(det, feats, labels, geo.n_lanes, satellite=satellite.to_numpy())
+    traj = result.trajectories.sort_values(["track_id", "t"])
+    # Each satellite gets its chain's nearest state: no jump along either track.
+    assert (traj.groupby("track_id")["x_m"].diff().dropna() >= 0).all()
+    assert traj.groupby("track_id")["lane"].nunique().tolist() == [1, 1]
+
+
 def test_labels_are_renumbered_canonically():
     sensors, det = _two_lane_case()
     geo = layout.Layout.from_frame(sensors)

@@ -164,7 +164,10 @@ def _fill_satellites(features, number, satellite, position, speed, lane):
     ts = ordered["t"].to_numpy()
     span = np.where(ts[right] > ts[left], ts[right] - ts[left], 1.0)
     w = np.clip((t[sat] - ts[left]) / span, 0.0, 1.0)
-    nearest = np.where(w < 0.5, left, right)
+    # Before its chain's first detection or after its last, a satellite's neighbour on the
+    # other side belongs to another track: take the own one.
+    own_left = same[left] == number[sat]
+    nearest = np.where(own_left & ((w < 0.5) | (same[right] != number[sat])), left, right)
     position, speed, lane = position.copy(), speed.copy(), lane.copy()
     position[sat] = np.where(ok, xs[left] + w * (xs[right] - xs[left]), xs[nearest])
     speed[sat] = np.where(ok, vs[left] + w * (vs[right] - vs[left]), vs[nearest])
