@@ -166,3 +166,49 @@ def make_result(truth: io.Truth, tracks: dict[str, list[str]], trajectories=None
             }
         )
     return io.Result(assignments, table, trajectories)
+
+
+def make_event_case(trajectories=None):
+    """Five vehicles past four sensors of line 0 (x = 0, 15, 30, 45 m; lane 0 by their side).
+
+    A and B swap tracks at x = 30 m (X: a1 a2 f1 b3 b4, Y: b1 b2 a3 a4) with a false
+    detection f1 inside X; C's track breaks at c3 (Z: c1 c2, W: c3 c4) with no switch; D
+    and E follow each other in one track V (d1 d2 e1 e2): a switch with no break.
+    """
+    times = {"a": 1.0, "b": 1.5, "c": 10.0, "d": 20.0, "e": 30.0}
+    truth = make_truth(
+        {v.upper(): [f"{v}{i}" for i in range(1, 5 if v in "abc" else 3)] for v in times},
+        false=["f1"],
+        trajectories=trajectories,
+    )
+    sensors = pd.DataFrame(
+        {
+            "sensor_id": [f"s{line}{k}" for line in range(3) for k in range(4)],
+            "x_m": [15.0 * k for _ in range(3) for k in range(4)],
+            "y_m": [3.5 * line for line in range(3) for _ in range(4)],
+        }
+    )
+    det_ids = truth.detections["det_id"].tolist()
+    k = [0 if d == "f1" else int(d[1]) - 1 for d in det_ids]
+    t_on = [3.2 if d == "f1" else times[d[0]] + k[i] for i, d in enumerate(det_ids)]
+    detections = pd.DataFrame(
+        {
+            "det_id": det_ids,
+            "sensor_id": ["s02" if d == "f1" else f"s0{k[i]}" for i, d in enumerate(det_ids)],
+            "t_on": t_on,
+            "t_off": np.asarray(t_on) + 0.3,
+            "strength_nT": 80.0,
+            "side": 1,
+        }
+    )
+    result = make_result(
+        truth,
+        {
+            "X": ["a1", "a2", "f1", "b3", "b4"],
+            "Y": ["b1", "b2", "a3", "a4"],
+            "Z": ["c1", "c2"],
+            "W": ["c3", "c4"],
+            "V": ["d1", "d2", "e1", "e2"],
+        },
+    )
+    return result, truth, detections, sensors

@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import make_result, make_truth
+from conftest import make_event_case, make_result, make_truth
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linear_sum_assignment
@@ -464,3 +464,68 @@ def test_scores_presentation():
     assert isinstance(d["idtp"], int) and isinstance(d["idf1"], float)
     text = s.to_text()
     assert "idf1" in text and "1.0000" in text and "gate 5 m" in text
+
+
+# --------------------------------------------------------------------------- identity events
+
+
+def test_identity_events_known_case():
+    result, truth, detections, sensors = make_event_case()
+    events = metrics.identity_events(result, truth, detections, sensors)
+    assert list(events.columns) == [
+        "det_id", "t", "x_m", "lane", "event", "track_id", "vehicle_id"
+    ]  # fmt: skip
+    got = {(e, d) for e, d in zip(events["event"], events["det_id"], strict=True)}
+    assert got == {
+        ("switch", "a3"),
+        ("switch", "b3"),
+        ("switch", "e1"),
+        ("break", "a3"),
+        ("break", "b3"),
+        ("break", "c3"),
+        ("false", "f1"),
+    }
+    a3 = events[(events["det_id"] == "a3") & (events["event"] == "switch")].iloc[0]
+    assert (a3["t"], a3["x_m"], a3["lane"], a3["track_id"], a3["vehicle_id"]) == (
+        3.0,
+        30.0,
+        0,
+        "Y",
+        "A",
+    )
+    f1 = events[events["event"] == "false"].iloc[0]
+    assert (f1["track_id"], f1["vehicle_id"], f1["x_m"]) == ("X", "", 30.0)
+    assert events["event"].tolist() == ["switch"] * 3 + ["break"] * 3 + ["false"]
+    # Breaks are what evaluate counts as identity switches (per vehicle, over time).
+    s = metrics.evaluate(result, truth, detections=detections)
+    assert (events["event"] == "break").sum() == s.id_switches == 3
+
+
+def test_identity_events_lane_from_the_truth_trajectory():
+    trajectories = pd.DataFrame(
+        {
+            "vehicle_id": ["A", "A"],
+            "t": [0.0, 10.0],
+            "x_m": [-15.0, 135.0],
+            "y_m": 5.25,
+            "lane": 1,
+            "speed_mps": 15.0,
+        }
+    )
+    result, truth, detections, sensors = make_event_case(trajectories)
+    events = metrics.identity_events(result, truth, detections, sensors)
+    lanes = dict(zip(events["det_id"] + events["event"], events["lane"], strict=True))
+    # A's truth says lane 1; B has no truth trajectory: the detection's own reading (lane 0).
+    assert lanes["a3switch"] == lanes["a3break"] == 1
+    assert lanes["b3switch"] == lanes["b3break"] == 0
+
+
+def test_identity_events_of_a_perfect_result_are_none():
+    _, truth, detections, sensors = make_event_case()
+    perfect = make_result(
+        truth,
+        {v: truth.detections.loc[truth.detections["vehicle_id"] == v, "det_id"].tolist()
+         for v in "ABCDE"},
+    )  # fmt: skip
+    events = metrics.identity_events(perfect, truth, detections, sensors)
+    assert events.empty and "event" in events.columns

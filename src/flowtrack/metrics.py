@@ -443,13 +443,23 @@ class _Events:
     false_tracks: int
 
 
+def _changes(det: _DetectionFrame, group: np.ndarray, value: np.ndarray) -> np.ndarray:
+    """Rows where ``value`` changes between consecutive detections of one ``group``.
+
+    Over the detections that are both a vehicle's and in a track, each group's (a vehicle's
+    or a track's) detections in time order; the row returned is the later detection of each
+    changing pair.
+    """
+    both = np.flatnonzero((det.vehicle >= 0) & (det.track >= 0))
+    order = both[np.lexsort((det.rank[both], group[both]))]
+    g, v = group[order], value[order]
+    change = (g[1:] == g[:-1]) & (v[1:] != v[:-1])
+    return order[1:][change]
+
+
 def _track_events(det: _DetectionFrame, ident: _Identity) -> _Events:
     n_v = det.vehicle_ids.size
-    both = np.flatnonzero((det.vehicle >= 0) & (det.track >= 0))
-    order = both[np.lexsort((det.rank[both], det.vehicle[both]))]
-    v, k = det.vehicle[order], det.track[order]
-    switch = (v[1:] == v[:-1]) & (k[1:] != k[:-1])
-    switches = np.bincount(v[1:][switch], minlength=n_v)
+    switches = np.bincount(det.vehicle[_changes(det, det.vehicle, det.track)], minlength=n_v)
 
     matched = ident.match >= 0
     track_size = np.zeros(n_v, dtype=np.int64)
@@ -467,6 +477,89 @@ def _track_events(det: _DetectionFrame, ident: _Identity) -> _Events:
         accurate=accurate,
         false_tracks=int((n_false > 0.5 * det.n_track_det).sum()),
     )
+
+
+EVENTS = ("switch", "break", "false")
+"""Kinds of :func:`identity_events`, in the order they are reported."""
+
+
+def identity_events(
+    result: Result, truth: Truth, detections: pd.DataFrame, sensors
+) -> pd.DataFrame:
+    """The detections where a result goes wrong about identity, one row per event.
+
+    Parameters
+    ----------
+    result : flowtrack.io.Result
+        The result's assignments (``det_id, track_id``; empty = judged false) and tracks.
+    truth : flowtrack.io.Truth
+        Truth detections (and, for the lane of each event, truth trajectories if present).
+    detections : DataFrame
+        The detections (``det_id, sensor_id, t_on`` s, ``side``): time order and place.
+    sensors : DataFrame or flowtrack.layout.Layout
+        The layout (``sensor_id, x_m`` m, ``y_m``), to place each detection on the road.
+
+    Returns
+    -------
+    DataFrame
+        ``det_id``, ``t`` (``t_on``, s), ``x_m`` (the sensor's position, m), ``lane``,
+        ``event``, ``track_id`` and ``vehicle_id`` (``""`` for none), sorted by ``event`` (in
+        :data:`EVENTS` order) then ``t``. Events:
+
+        ``switch``
+            A track's detection whose vehicle differs from that of the track's previous
+            detection (over the track's detections that belong to a vehicle, in ``t_on``
+            order): the track jumped from one vehicle to another.
+        ``break``
+            A vehicle's detection in a different track from the vehicle's previous detection
+            in a track: the vehicle's track broke here. Their number is
+            :attr:`Scores.id_switches` (which counts, per vehicle, these track changes);
+            :attr:`Scores.fragmentations` counts distinct tracks instead, so it is at most
+            this number.
+        ``false``
+            A detection that belongs to no vehicle (truth kind ``false``) put in a track.
+
+        ``lane`` is the true vehicle's lane at ``t`` (its last truth trajectory row at or
+        before ``t``) when truth trajectories cover it, otherwise the lane the detection's
+        line and side point to (:meth:`flowtrack.layout.Layout.apparent_lane`).
+    """
+    from flowtrack.layout import Layout
+
+    layout = sensors if isinstance(sensors, Layout) else Layout.from_frame(sensors)
+    det = _DetectionFrame.build(result, truth, detections)
+    rows = [
+        _changes(det, det.track, det.vehicle),
+        _changes(det, det.vehicle, det.track),
+        np.flatnonzero((det.vehicle < 0) & (det.track >= 0)),
+    ]
+    kind = np.repeat(np.array(EVENTS, dtype=object), [r.size for r in rows])
+    rows = np.concatenate(rows)
+    at = _positions(truth.detections["det_id"], detections["det_id"])[rows]
+    sensor = layout.index_of(detections["sensor_id"].to_numpy()[at])
+    t = detections["t_on"].to_numpy(dtype=float)[at]
+    lane = layout.apparent_lane(sensor, detections["side"].to_numpy()[at]).astype(np.int64)
+    vehicle = det.vehicle[rows]
+    tt = truth.trajectories
+    if tt is not None and len(tt) and rows.size:
+        g = pd.Index(det.vehicle_ids).get_indexer(tt["vehicle_id"].to_numpy(dtype=object))
+        order = _sorted_by_group(g, tt["t"].to_numpy(dtype=float))
+        left, _, _, inside = _bracket(g[order], tt["t"].to_numpy(dtype=float)[order], vehicle, t)
+        known = inside & (vehicle >= 0)
+        lane[known] = tt["lane"].to_numpy(dtype=np.int64)[order][left[known]]
+    events = pd.DataFrame(
+        {
+            "det_id": truth.detections["det_id"].to_numpy(dtype=object)[rows],
+            "t": t,
+            "x_m": layout.x_m[sensor].astype(float),
+            "lane": lane,
+            "event": kind,
+            "track_id": np.where(det.track[rows] >= 0, det.track_ids[det.track[rows]], ""),
+            "vehicle_id": np.where(vehicle >= 0, det.vehicle_ids[vehicle], ""),
+        }
+    )
+    rank = events["event"].map({e: i for i, e in enumerate(EVENTS)})
+    order = np.lexsort((events["t"].to_numpy(), rank.to_numpy()))
+    return events.iloc[order].reset_index(drop=True)
 
 
 # --------------------------------------------------------------------------- interpolation
