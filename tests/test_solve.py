@@ -58,6 +58,24 @@ def test_cli_solve_writes_the_contract_tables(case_files, tmp_path, capsys):
     assert "30 vehicles" in text and "lane 0: 15" in text and "m/s" in text
 
 
+def test_cli_solve_plot_writes_the_time_space_picture(case_files, tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    _, sensors, detections = case_files
+    out = tmp_path / "out"
+    argv = ["solve", str(detections), "--layout", str(sensors), "-o", str(out), "--json"]
+    assert main([*argv, "--method", "km", "--plot"]) == EXIT_OK
+    written = json.loads(capsys.readouterr().out)["written"]
+    picture = out / "time_space.png"
+    assert str(picture) in written
+    assert picture.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    names = {"assignments.csv", "tracks.csv", "trajectories.csv", "time_space.png"}
+    assert {p.name for p in out.iterdir()} == names  # no temporary file left
+    # Without --plot no picture is drawn.
+    other = tmp_path / "other"
+    assert main(["solve", str(detections), "--layout", str(sensors), "-o", str(other)]) == EXIT_OK
+    assert not (other / "time_space.png").exists()
+
+
 def test_cli_solve_of_no_detections_writes_empty_tables(case_files, tmp_path):
     _, sensors, detections = case_files
     empty = tmp_path / "empty.csv"

@@ -188,6 +188,11 @@ def _cmd_solve(args) -> int:
         if bar is not None:
             bar.close()
     written = io.write_result(args.output, estimator.result_)
+    if args.plot:
+        from flowtrack import plot
+
+        figure = plot.result_time_space(estimator.result_, detections, sensors)
+        written.append(plot.save_figure(Path(args.output) / "time_space.png", figure))
     summary = tracks.summarise(estimator.result_)
     summary["detections"] = len(detections)
     summary["seconds"] = estimator.timings_["total"]
@@ -351,6 +356,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["cv", "ca"],
         help="km: Kalman motion model, constant velocity or constant acceleration (default "
         "cv); flow tracks are constant-velocity",
+    )
+    p.add_argument(
+        "--plot",
+        action="store_true",
+        help="also write OUTDIR/time_space.png: the tracks per lane (time s, position m, "
+        "colour = speed m/s) over the detections as dots (needs matplotlib)",
     )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(run=_cmd_solve)
