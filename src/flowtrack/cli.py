@@ -211,6 +211,26 @@ def _cmd_solve(args) -> int:
     return EXIT_OK
 
 
+def _cmd_compare(args) -> int:
+    from flowtrack import compare, units
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    try:
+        window = units.duration_s(args.window)
+        if not window > 0:
+            raise ValueError(f"--window must be a positive duration, got {args.window}")
+        table = compare.compare(args.case_dir, methods=methods, window_s=window, out=args.output)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from exc
+    if args.json:
+        print(json.dumps(compare.to_json(table), indent=2))
+    else:
+        print(compare.to_text(table))
+        if args.output is not None:
+            print(f"wrote {args.output}")
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------- parser
 
 
@@ -365,6 +385,35 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(run=_cmd_solve)
+
+    p = sub.add_parser(
+        "compare",
+        help="run several methods on one case with truth and print one table",
+        description="Run each method on the detections of CASE_DIR (a case folder with its "
+        "truth_* tables), score it against the truth (flowtrack evaluate's definitions) and "
+        "print one row per method: IDF1, IDP, IDR, track accuracy, identity switches, "
+        "fragmentations, false tracks, count error, speed MAE (m/s), build, solve and total "
+        "time (s, wall), and peak and base resident memory (MiB) of a fresh process per "
+        "method. With -o, also write compare.csv, compare.json, each method's result tables "
+        "in OUT/<method>/, time_space_<method>.png and error_view.png.",
+    )
+    p.add_argument("case_dir", type=Path, metavar="CASE_DIR", help="case folder with truth")
+    p.add_argument(
+        "--methods",
+        default="flow,km",
+        help="comma-separated methods, in the table's order (default flow,km; available: "
+        + ", ".join(METHODS)
+        + ")",
+    )
+    p.add_argument(
+        "--window",
+        default=f"{WINDOW_S:g}s",
+        help=f"window length for the windowed methods (flow), e.g. 60s or 2min (default "
+        f"{WINDOW_S:g} s)",
+    )
+    p.add_argument("-o", "--output", type=Path, metavar="OUT", help="folder for tables, pictures")
+    p.add_argument("--json", action="store_true", help="print the rows as one JSON list")
+    p.set_defaults(run=_cmd_compare)
     return parser
 
 

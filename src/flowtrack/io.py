@@ -599,6 +599,12 @@ def write_result(folder, result: Result, *, suffix: str = ".csv") -> list[Path]:
 
     The frames must carry the contract's columns (extra columns are written too).
     """
+    return write_tables(result_tables(folder, result, suffix=suffix))
+
+
+def result_tables(folder, result: Result, *, suffix: str = ".csv") -> dict[Path, pd.DataFrame]:
+    """The tables :func:`write_result` writes, path → frame with the contract's columns first,
+    to write them in one :func:`write_tables` transaction with others."""
     tables = {}
     for name, columns in RESULT_COLUMNS.items():
         frame = getattr(result, name)
@@ -607,7 +613,7 @@ def write_result(folder, result: Result, *, suffix: str = ".csv") -> list[Path]:
             raise ValueError(f"result table {name} lacks columns {missing}")
         extra = [c for c in frame.columns if c not in columns]
         tables[Path(folder) / f"{name}{suffix}"] = frame[list(columns) + extra]
-    return write_tables(tables)
+    return tables
 
 
 # --------------------------------------------------------------------------- whole cases
