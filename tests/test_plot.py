@@ -129,3 +129,9 @@ def test_save_figure_writes_atomically(tmp_path):
     path = plot.save_time_space(tmp_path / "pics" / "ts.png", _truth_trajectories())
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert [p.name for p in path.parent.iterdir()] == ["ts.png"]
+    from PIL import Image
+
+    with Image.open(path) as picture:
+        assert picture.mode == "P"  # a 256-colour palette
+    pdf = plot.save_figure(tmp_path / "ts.pdf", plot.time_space(_truth_trajectories()))
+    assert pdf.read_bytes()[:5] == b"%PDF-"

@@ -12,6 +12,7 @@ picture is drawn, so the rest of the package works without it.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from io import BytesIO
 from pathlib import Path
 
 import numpy as np
@@ -21,11 +22,22 @@ from flowtrack.io import Result, Truth
 from flowtrack.layout import Layout
 
 EVENT_STYLE = {
-    "switch": dict(marker="X", color="#d62728", label="identity switch (track jumps vehicle)"),
-    "break": dict(marker="^", color="#1f4fd6", label="track break (vehicle changes track)"),
-    "false": dict(marker="s", color="#ff8c00", label="false detection absorbed"),
+    "break": dict(marker="o", facecolors="none", edgecolors="#1f4fd6", linewidths=1.0),
+    "switch": dict(marker="x", c="#d62728", linewidths=1.2),
+    "false": dict(marker="s", c="#ff8c00", edgecolors="k", linewidths=0.4),
 }
-"""Marker of each :data:`flowtrack.metrics.EVENTS` kind in :func:`error_view`."""
+"""Markers of the :data:`flowtrack.metrics.EVENTS` kinds in :func:`error_view`: a switch and a
+break at the same detection (two vehicles swapping tracks) read as a cross in a circle."""
+
+EVENT_AREA = {"break": 2.5, "switch": 1.0, "false": 1.2}
+"""Marker area of each kind relative to a switch's."""
+
+EVENT_LABEL = {
+    "switch": "identity switch (track jumps to another vehicle)",
+    "break": "track break (vehicle continues in another track)",
+    "false": "false detection absorbed into a track",
+}
+"""Legend text of each event kind in :func:`error_view`."""
 
 
 def _pyplot():
@@ -301,30 +313,23 @@ def error_view(
         squeeze=False,
     )
     segments = {ln: _lane_segments(t, x, ids, speed, lane == ln, max_segments)[0] for ln in lanes}
+    events = {m: identity_events(results[m], truth, detections, layout) for m in methods}
+    shown = {m: _in_ranges(e, t_range_s, x_range_m) for m, e in events.items()}
+    # Smaller markers as a panel fills up (one size for all, so panels compare).
+    most = max([(e["lane"] == ln).sum() for e in shown.values() for ln in lanes], default=0)
+    size = float(np.clip(22.0 * np.sqrt(150.0 / max(most, 1)), 6.0, 22.0))
     for j, method in enumerate(methods):
-        events = identity_events(results[method], truth, detections, layout)
-        counts = events["event"].value_counts()
-        shown = _in_ranges(events, t_range_s, x_range_m)
+        counts = events[method]["event"].value_counts()
         for i, ln in enumerate(lanes):
             ax = axes[i, j]
             ax.add_collection(
                 LineCollection(segments[ln], colors="0.78", linewidths=width, rasterized=True)
             )
-            here = shown[shown["lane"] == ln]
-            for kind in EVENTS:
+            here = shown[method][shown[method]["lane"] == ln]
+            for kind, style in EVENT_STYLE.items():
                 pick = here[here["event"] == kind]
-                style = EVENT_STYLE[kind]
-                ax.scatter(
-                    pick["t"],
-                    pick["x_m"],
-                    s=22,
-                    marker=style["marker"],
-                    c=style["color"],
-                    lw=0.4,
-                    edgecolors="k",
-                    alpha=0.85,
-                    zorder=3,
-                )
+                area = size * EVENT_AREA[kind]
+                ax.scatter(pick["t"], pick["x_m"], s=area, alpha=0.9, zorder=3, **style)
             ax.grid(True, lw=0.3, alpha=0.5)
             if j == 0:
                 ax.set_ylabel(f"lane {ln}\nposition x (m)")
@@ -342,11 +347,11 @@ def error_view(
             [],
             ls="",
             marker=EVENT_STYLE[k]["marker"],
-            markerfacecolor=EVENT_STYLE[k]["color"],
-            markeredgecolor="k",
-            markeredgewidth=0.4,
-            markersize=7,
-            label=EVENT_STYLE[k]["label"],
+            markerfacecolor=EVENT_STYLE[k].get("facecolors", EVENT_STYLE[k].get("c")),
+            markeredgecolor=EVENT_STYLE[k].get("edgecolors", EVENT_STYLE[k].get("c")),
+            markeredgewidth=EVENT_STYLE[k]["linewidths"],
+            markersize=6 * np.sqrt(EVENT_AREA[k]),
+            label=EVENT_LABEL[k],
         )
         for k in EVENTS
     ]
@@ -360,14 +365,26 @@ def save_figure(path, fig, *, dpi: int = 130) -> Path:
     """Write ``fig`` to ``path`` (PNG, PDF or SVG by its suffix) atomically, then close it.
 
     The picture goes to a temporary file beside ``path`` and is renamed into place, so a
-    reader never sees half a file.
+    reader never sees half a file. A PNG is stored with a 256-colour palette (Pillow's fast
+    octree, Pillow being a matplotlib dependency): on the time-space diagrams a fifth to a
+    third of the full-colour size, with no difference visible.
     """
     plt = _pyplot()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
     try:
-        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+        if path.suffix.lower() == ".png":
+            from PIL import Image
+
+            buffer = BytesIO()
+            fig.savefig(buffer, dpi=dpi, bbox_inches="tight", format="png")
+            picture = Image.open(buffer).convert("RGB")
+            picture.quantize(256, method=Image.Quantize.FASTOCTREE).save(
+                tmp, format="png", optimize=True
+            )
+        else:
+            fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
         tmp.replace(path)
     finally:
         plt.close(fig)
