@@ -60,6 +60,15 @@ def test_time_space_one_panel_per_lane_with_a_speed_colour_bar():
     assert [_n_segments(ax) for ax in panels] == [6, 24]
 
 
+def test_time_space_zoom_draws_only_inside():
+    traj = _truth_trajectories()
+    fig = plot.time_space(traj, t_range_s=(0.0, 8.0), x_range_m=(0.0, 50.0))
+    # A and B only: their samples at 0-45 m and the neighbours at -15 m and 60 m, so the
+    # lines run on to the panel's edges (five segments each); C starts at 9 s.
+    assert _n_segments(fig.axes[0]) == 10
+    assert fig.axes[0].get_xlim() == (0.0, 8.0) and fig.axes[0].get_ylim() == (0.0, 50.0)
+
+
 def test_time_space_thins_long_inputs():
     t = np.arange(0.0, 3600.0, 0.5)
     traj = pd.DataFrame({"track_id": "T1", "t": t, "x_m": 10.0 * t, "lane": 0, "speed_mps": 10.0})

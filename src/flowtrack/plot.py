@@ -21,6 +21,9 @@ import pandas as pd
 from flowtrack.io import Result, Truth
 from flowtrack.layout import Layout
 
+SPEED_LEVELS = 13
+"""Colour steps of the speed scale of :func:`time_space`."""
+
 EVENT_STYLE = {
     "break": dict(marker="o", facecolors="none", edgecolors="#1f4fd6", linewidths=1.0),
     "switch": dict(marker="x", c="#d62728", linewidths=1.2),
@@ -109,13 +112,28 @@ def _limits(axes, t, x, t_range_s, x_range_m) -> None:
             ax.set_ylim(*x_range_m)
 
 
-def _in_ranges(frame: pd.DataFrame, t_range_s, x_range_m) -> pd.DataFrame:
+def _inside(frame: pd.DataFrame, t_range_s, x_range_m) -> np.ndarray:
     keep = np.ones(len(frame), dtype=bool)
     if t_range_s is not None:
         keep &= frame["t"].between(*t_range_s).to_numpy()
     if x_range_m is not None:
         keep &= frame["x_m"].between(*x_range_m).to_numpy()
-    return frame[keep]
+    return keep
+
+
+def _in_ranges(frame: pd.DataFrame, t_range_s, x_range_m, id_column: str | None = None):
+    """Rows inside the time span (s) and stretch of road (m); with ``id_column``, also each
+    inside row's neighbours in time of the same id, so lines run on to the panel's edges."""
+    if id_column is None:
+        return frame[_inside(frame, t_range_s, x_range_m)]
+    frame = frame.sort_values([id_column, "t"], kind="stable")
+    inside = _inside(frame, t_range_s, x_range_m)
+    ids = frame[id_column].to_numpy()
+    same = ids[1:] == ids[:-1]
+    near = inside.copy()
+    near[:-1] |= inside[1:] & same
+    near[1:] |= inside[:-1] & same
+    return frame[near]
 
 
 def time_space(
@@ -128,6 +146,8 @@ def time_space(
     max_points: int = 200_000,
     speed_max_mps: float | None = None,
     title: str | None = None,
+    t_range_s: tuple[float, float] | None = None,
+    x_range_m: tuple[float, float] | None = None,
 ):
     """Time-space diagram per lane: time (s) on x, position (m) on y, colour = speed (m/s).
 
@@ -153,6 +173,9 @@ def time_space(
         Top of the colour scale, m/s (default: the 99th percentile of speed).
     title : str, optional
         Figure title.
+    t_range_s, x_range_m : (float, float), optional
+        Draw only this time span (s) and stretch of road (m): at an hour of a busy road the
+        lines merge into a speed field, a few minutes show every vehicle.
 
     Returns
     -------
@@ -169,13 +192,18 @@ def time_space(
 
     if id_column is None:
         id_column = "vehicle_id" if "vehicle_id" in trajectories.columns else "track_id"
+    trajectories = _in_ranges(trajectories, t_range_s, x_range_m, id_column)
+    if points is not None:
+        points = _in_ranges(points, t_range_s, x_range_m)
     t, x, ids, lane, speed = _sorted_samples(trajectories, id_column)
     if lanes is None:
         lanes = np.unique(lane)[::-1]
     lanes = list(lanes)
     vmax = speed_max_mps or (float(np.quantile(speed, 0.99)) if speed.size else 1.0)
     norm = plt.Normalize(0.0, max(vmax, 1e-6))
-    cmap = plt.get_cmap("turbo_r")
+    # Discrete steps (about 2 m/s on a motorway) read better than a continuous ramp and
+    # survive the palette PNG of save_figure unchanged.
+    cmap = plt.get_cmap("turbo_r", SPEED_LEVELS)
     width = _line_width(np.unique(ids).size, len(lanes))
     fig, axes = plt.subplots(
         len(lanes), 1, figsize=(11, 2.6 * len(lanes) + 1.0), sharex=True, squeeze=False
@@ -188,12 +216,14 @@ def time_space(
         ax.add_collection(lc)
         if points is not None and len(points):
             here = _thin(points[points["lane"] == ln], max_points)
+            # Lighter as dots crowd, so an hour of detections does not blacken the panel.
+            alpha = float(np.clip(0.6 * np.sqrt(20_000 / max(len(here), 1)), 0.1, 0.6))
             ax.scatter(
-                here["t"], here["x_m"], s=1.0, c="k", lw=0, rasterized=True, alpha=0.6, zorder=0.5
+                here["t"], here["x_m"], s=1.0, c="k", lw=0, rasterized=True, alpha=alpha, zorder=0.5
             )
         ax.set_ylabel(f"lane {ln}\nposition x (m)")
         ax.grid(True, lw=0.3, alpha=0.5)
-    _limits(axes, t, x, None, None)
+    _limits(axes, t, x, t_range_s, x_range_m)
     axes[-1].set_xlabel("time t (s)")
     sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
     fig.colorbar(sm, ax=list(axes), label="speed (m/s)", fraction=0.03, pad=0.01)
@@ -297,7 +327,7 @@ def error_view(
     layout = sensors if isinstance(sensors, Layout) else Layout.from_frame(sensors)
     if truth.trajectories is None:
         raise ValueError("error_view needs truth trajectories")
-    truth_traj = _in_ranges(truth.trajectories, t_range_s, x_range_m)
+    truth_traj = _in_ranges(truth.trajectories, t_range_s, x_range_m, "vehicle_id")
     t, x, ids, lane, speed = _sorted_samples(truth_traj, "vehicle_id")
     if lanes is None:
         lanes = range(layout.n_lanes)
@@ -317,7 +347,7 @@ def error_view(
     shown = {m: _in_ranges(e, t_range_s, x_range_m) for m, e in events.items()}
     # Smaller markers as a panel fills up (one size for all, so panels compare).
     most = max([(e["lane"] == ln).sum() for e in shown.values() for ln in lanes], default=0)
-    size = float(np.clip(22.0 * np.sqrt(150.0 / max(most, 1)), 6.0, 22.0))
+    size = float(np.clip(22.0 * np.sqrt(150.0 / max(most, 1)), 3.0, 22.0))
     for j, method in enumerate(methods):
         counts = events[method]["event"].value_counts()
         for i, ln in enumerate(lanes):
@@ -355,9 +385,11 @@ def error_view(
         )
         for k in EVENTS
     ]
-    fig.legend(handles=handles, loc="lower center", ncol=len(handles), frameon=False)
+    ncol = len(handles) if len(methods) > 1 else 2  # one column of panels is narrow
+    fig.legend(handles=handles, loc="lower center", ncol=ncol, frameon=False)
     fig.suptitle("identity errors per method over the truth (grey)")
-    fig.tight_layout(rect=(0, 0.05, 1, 0.97))
+    legend_in = 0.32 * -(-len(handles) // ncol)  # its rows, inches
+    fig.tight_layout(rect=(0, legend_in / fig.get_figheight(), 1, 0.97))
     return fig
 
 
