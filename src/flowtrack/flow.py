@@ -9,6 +9,9 @@ Iterative re-weighting: the first pass prices every link from its source detecti
 each further pass rebuilds the graph with a :class:`flowtrack.predictors.TrackPredictor` made
 from the previous pass's tracks (each link priced from its source's causal track state) and
 solves again, until the labels stop changing or ``n_passes`` is reached.
+
+Clocks: before the passes, one pass on the raw times gives tracks from which each sensor's
+clock offset is estimated (:mod:`flowtrack.clocks`); the passes run on corrected times.
 :func:`solve_passes` is that loop on its own, for a caller that solves windows
 (:mod:`flowtrack.windows`).
 """
@@ -98,7 +101,6 @@ class Passes:
     satellite: np.ndarray
     n_new: int
     passes: pd.DataFrame
-    clock_offsets: np.ndarray
 
 
 def solve_passes(
@@ -112,7 +114,6 @@ def solve_passes(
     n_passes: int = 3,
     carried: np.ndarray | None = None,
     context: Context | None = None,
-    calibrate_clocks: bool = True,
 ) -> Passes:
     """The iterative re-weighting over one set of detections, then the satellites.
 
@@ -127,17 +128,12 @@ def solve_passes(
         in their tracks (never attached elsewhere as satellites, never dissolved).
     context : Context, optional
         The detections around them; none if omitted.
-    calibrate_clocks : bool
-        After the first pass, estimate the sensors' clock offsets from the chains of all the
-        detections (:mod:`flowtrack.clocks`) and remove them from the times of the later
-        passes. The offsets are returned; the features given are never changed.
     """
     n = len(features)
     carried = np.zeros(0, dtype=np.int64) if carried is None else np.asarray(carried)
     if context is None:
         context = Context(features, np.arange(n), np.full(n, -1), np.zeros(0, int), 0, None)
-    nodes, raw = context.nodes, context.features
-    around, offsets = raw, np.zeros(layout.n_sensors)
+    nodes, around = context.nodes, context.features
     prior = DetectionPrior(around, layout, model, context.speed_mps)
     predictor, chain, labels, rows, candidates = prior, None, None, [], None
     for _ in range(max(int(n_passes), 1)):
@@ -174,12 +170,6 @@ def solve_passes(
         identity[fresh] = context.next_id + np.arange(fresh.size)
         labels = context.labels.copy()
         labels[nodes] = np.where(chain >= 0, identity[chain], -1)
-        if calibrate_clocks and len(rows) == 1:
-            # Once, from the first pass's chains: later passes would only move the offsets
-            # by their noise, at a fifth of a pass's time each.
-            offsets = clocks.estimate_offsets(raw, labels, layout.n_sensors)
-            around = clocks.corrected_features(raw, offsets)
-            features = around.iloc[nodes].reset_index(drop=True)
         predictor = TrackPredictor(around, layout, model, labels, speed_mps=prior.speed_mps)
         scores = track_scores(graph, solution.flow, chain)
         scores.index = identity[scores.index.to_numpy()]
@@ -196,7 +186,6 @@ def solve_passes(
         satellite[nodes],
         int(fresh.size),
         pd.DataFrame(rows),
-        offsets,
     )
 
 
@@ -249,9 +238,9 @@ class FlowTracker:
         Solves at most, the first from bare detections, the others re-costed from the
         previous pass's tracks. Default 3; 1 turns re-weighting off.
     calibrate_clocks : bool
-        After the first pass, estimate every sensor's clock offset from its tracks
-        (:mod:`flowtrack.clocks`) and remove it from the detection times of the later passes
-        and of the result. Default True.
+        Before the passes, track once without re-weighting, estimate every sensor's clock
+        offset from those tracks (:mod:`flowtrack.clocks`) and remove it from the detection
+        times of the passes and of the result. Default True.
 
     Attributes
     ----------
@@ -270,18 +259,20 @@ class FlowTracker:
     graph_ : FlowGraph
     solution_ : FlowSolution
     build_time_s_, solve_time_s_ : float
-        Wall time to build the graphs (features included) and to solve them, s, all passes.
+        Wall time to build the graphs (features included) and to solve them, s, all passes
+        (the clock pass included).
     timings_ : dict
-        Wall time (s): ``features``, ``build`` (the graphs, all passes), ``solve`` (the
-        solver, all passes) and ``total``, as :mod:`flowtrack.solve` defines them.
+        Wall time (s): ``features``, ``build`` (the graphs, all passes and the clock pass),
+        ``solve`` (the solver, likewise) and ``total``, as :mod:`flowtrack.solve` defines them.
     chain_labels_ : int32 array
         The flow's own labels, before satellites were attached.
     satellite_ : bool array (n_detections,)
         Detections attached to a track as a split part or a far-line reading
         (:mod:`flowtrack.satellites`); they are not part of the track's chain.
     passes_ : DataFrame
-        One row per pass: ``objective`` (nats), ``n_tracks``, ``changed`` (detections whose
-        track changed against the previous pass), ``build_s``, ``solve_s``.
+        One row per pass after the clock pass: ``objective`` (nats), ``n_tracks``,
+        ``changed`` (detections whose track changed against the previous pass), ``build_s``,
+        ``solve_s``.
     """
 
     def __init__(
@@ -319,32 +310,29 @@ class FlowTracker:
         model = self.model or LinkModel()
         start = time.perf_counter()
         raw = detection_features(detections, layout, model.effective_length_m)
-        self.features_ = raw
-        self.clock_offsets_ = np.zeros(layout.n_sensors)
+        settings = {"solver": self.solver, "max_skip": self.max_skip, "window": self.window}
         features_s = time.perf_counter() - start
-        found = solve_passes(
-            raw,
-            layout,
-            model,
-            solver=self.solver,
-            max_skip=self.max_skip,
-            window=self.window,
-            n_passes=self.n_passes,
-            calibrate_clocks=self.calibrate_clocks,
-        )
+        self.clock_offsets_ = np.zeros(layout.n_sensors)
+        stages = []
+        if self.calibrate_clocks:
+            first = solve_passes(raw, layout, model, n_passes=1, **settings)
+            stages.append(first.passes)
+            self.clock_offsets_ = clocks.estimate_offsets(raw, first.chain, layout.n_sensors)
+        self.features_ = clocks.corrected_features(raw, self.clock_offsets_)
+        found = solve_passes(self.features_, layout, model, n_passes=self.n_passes, **settings)
+        stages.append(found.passes)
         self.graph_, self.solution_, self.passes_ = found.graph, found.solution, found.passes
         self.labels_, self.chain_labels_, self.satellite_ = (
             found.labels.astype(np.int32),
             found.chain.astype(np.int32),
             found.satellite,
         )
-        self.clock_offsets_ = found.clock_offsets
-        self.features_ = clocks.corrected_features(raw, self.clock_offsets_)
-        self.build_time_s_ = features_s + float(self.passes_["build_s"].sum())
-        self.solve_time_s_ = float(self.passes_["solve_s"].sum())
+        every = pd.concat(stages, ignore_index=True)
+        self.build_time_s_ = features_s + float(every["build_s"].sum())
+        self.solve_time_s_ = float(every["solve_s"].sum())
         self.timings_ = {
             "features": features_s,
-            "build": float(self.passes_["build_s"].sum()),
+            "build": float(every["build_s"].sum()),
             "solve": self.solve_time_s_,
             "total": time.perf_counter() - start,
         }

@@ -3,8 +3,16 @@ r"""Sliding time windows: the global tracker on recordings of any length.
 One min-cost circulation over an hour of a road (a million detections) needs gigabytes and
 grows superlinearly; a window of a minute is solved in tens of milliseconds. The windowed
 tracker solves windows in time order, each with the whole of
-:func:`flowtrack.flow.solve_passes` (the passes of the re-weighting, clock calibration,
-satellites), and keeps what one decides as the next one's starting point.
+:func:`flowtrack.flow.solve_passes` (the passes of the re-weighting, satellites), and keeps
+what one decides as the next one's starting point.
+
+Clocks. A sensor's clock offset is a property of the sensor, not of a window: estimated per
+window from a minute of tracks it is noisy, and it moves with the grid. So the windows are
+swept twice, as :class:`flowtrack.flow.FlowTracker` passes: once with one pass and true
+times, from whose tracks every sensor's offset is estimated over all the data
+(:func:`flowtrack.clocks.estimate_offsets`), then with the default passes on corrected
+times. On the 10 min ``stopgo`` case this took the grid shift from 2.5 % to 0.8 % of the
+assignments and IDF1 from 0.694 to 0.713, for a quarter more time.
 
 Windows
 -------
@@ -57,8 +65,7 @@ once over all the data, so a detection's links are priced alike in every window 
 every grid. How much moving the grid changes is measured by
 ``benchmarks/bench_windows.py``: with one pass the windows stay within the issue's 0.5 %
 on stop-and-go; the default three passes do not converge (a tenth of the detections change
-track from pass to pass) and each window calibrates its own clocks, so there the grid moves
-a few percent of the assignments.
+track from pass to pass), so there the grid moves about 1 % of the assignments.
 
 Parallel windows. With ``n_jobs = 2`` a forked worker solves the second half of the grid
 speculatively, starting with nothing carried, while this process solves the first half. The
@@ -208,7 +215,6 @@ class _Problem:
     solver: str | None
     max_skip: int
     n_passes: int
-    calibrate_clocks: bool
     speed: np.ndarray  # local speed of every detection, m/s
     t: np.ndarray  # t_on of every detection, s
     t_sorted: np.ndarray  # t_on in time order
@@ -273,11 +279,7 @@ for the Kalman speed to forget its prior, the occupancy mean, the last strength 
 and the lane vote (:class:`flowtrack.predictors.TrackPredictor`)."""
 
 
-def _problem(
-    detections, layout, model, solver, max_skip, n_passes, calibrate, window_s, overlap_s, origin_s
-):
-    features = detection_features(detections, layout, model.effective_length_m)
-    features = features.reset_index(drop=True)
+def _problem(features, layout, model, solver, max_skip, n_passes, window_s, overlap_s, origin_s):
     t = features["t_on"].to_numpy(dtype=float)
     by_time = np.argsort(t, kind="stable")
     sensor = features["sensor"].to_numpy()
@@ -299,7 +301,6 @@ def _problem(
         solver=solver,
         max_skip=max_skip,
         n_passes=n_passes,
-        calibrate_clocks=calibrate,
         speed=speed,
         t=t,
         t_sorted=t[by_time],
@@ -393,7 +394,6 @@ def _solve_window(p: _Problem, state: _State, k: int) -> dict:
         n_passes=p.n_passes,
         carried=carried,
         context=context,
-        calibrate_clocks=p.calibrate_clocks,
     )
     _commit(p, state, rows, found, float(w["commit"]), k)
     record.update(
@@ -611,9 +611,9 @@ class WindowedFlowTracker:
         Solves per window at most: the iterative re-weighting of
         :class:`flowtrack.flow.FlowTracker`. Default 3.
     calibrate_clocks : bool
-        Within each window, estimate the sensors' clock offsets from its tracks between
-        passes (:mod:`flowtrack.clocks`); at the end, estimate them from all the tracks and
-        give the result's times corrected. Default True.
+        Before the windows, sweep them once without re-weighting, estimate every sensor's
+        clock offset from all those tracks (:mod:`flowtrack.clocks`) and remove it from the
+        detection times of the windows and of the result. Default True.
     origin_s : float, optional
         Phase of the window grid: a window starts here (s). Default the first ``t_on``.
     n_jobs : int
@@ -691,26 +691,27 @@ class WindowedFlowTracker:
         if not isinstance(layout, Layout):
             layout = Layout.from_frame(layout)
         begin = time.perf_counter()
-        p = _problem(
-            detections,
-            layout,
-            self.model or LinkModel(),
-            self.solver,
-            int(self.max_skip),
-            int(self.n_passes),
-            bool(self.calibrate_clocks),
-            self.window_s,
-            self.overlap_s,
-            self.origin_s,
-        )
+        model = self.model or LinkModel()
+        raw = detection_features(detections, layout, model.effective_length_m)
+        raw = raw.reset_index(drop=True)
+        settings = (model, self.solver, int(self.max_skip))
+        grid = (self.window_s, self.overlap_s, self.origin_s)
         featured = time.perf_counter()
-        state, records = _run(p, int(self.n_jobs), self.progress)
-        decided = time.perf_counter()
         self.clock_offsets_ = np.zeros(layout.n_sensors)
-        if self.calibrate_clocks and len(p.features):
+        sweeps = []
+        if self.calibrate_clocks and len(raw):
+            first = _problem(raw, layout, *settings, 1, *grid)
+            progress = _halves(self.progress, 0)
+            state, records = _run(first, int(self.n_jobs), progress)
+            sweeps.append(records)
             chains = state.chain_labels()
-            self.clock_offsets_ = clocks.estimate_offsets(p.features, chains, layout.n_sensors)
-        self.features_ = clocks.corrected_features(p.features, self.clock_offsets_)
+            self.clock_offsets_ = clocks.estimate_offsets(raw, chains, layout.n_sensors)
+        self.features_ = clocks.corrected_features(raw, self.clock_offsets_)
+        p = _problem(self.features_, layout, *settings, int(self.n_passes), *grid)
+        progress = _halves(self.progress, 1) if sweeps else self.progress
+        state, records = _run(p, int(self.n_jobs), progress)
+        sweeps.append(records)
+        decided = time.perf_counter()
         self.labels_, self.satellite_ = state.labels, state.satellite
         self.n_tracks_ = int(np.unique(state.labels[state.labels >= 0]).size)
         self.windows_ = pd.DataFrame(records)
@@ -718,10 +719,11 @@ class WindowedFlowTracker:
             detections, self.features_, state.labels, layout.n_lanes, satellite=state.satellite
         )
         done = time.perf_counter()
+        every = pd.DataFrame([r for records in sweeps for r in records])
         self.timings_ = {
             "features": featured - begin,
-            "build": float(self.windows_["build_s"].sum()) if records else 0.0,
-            "solve": float(self.windows_["solve_s"].sum()) if records else 0.0,
+            "build": float(every["build_s"].sum()) if len(every) else 0.0,
+            "solve": float(every["solve_s"].sum()) if len(every) else 0.0,
             "windows": decided - featured,
             "result": done - decided,
             "total": done - begin,
@@ -731,3 +733,10 @@ class WindowedFlowTracker:
     def fit_predict(self, detections: pd.DataFrame, layout: Layout | pd.DataFrame) -> np.ndarray:
         """:meth:`fit`, then return ``labels_``."""
         return self.fit(detections, layout).labels_
+
+
+def _halves(progress, half: int):
+    """``progress`` for one of two sweeps over the grid, each counted as half the work."""
+    if progress is None:
+        return None
+    return lambda done, total: progress(half * total + done, 2 * total)
