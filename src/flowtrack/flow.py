@@ -183,7 +183,7 @@ def solve_passes(
         predictor = TrackPredictor(around, layout, model, labels, speed_mps=prior.speed_mps)
         scores = track_scores(graph, solution.flow, chain)
         scores.index = identity[scores.index.to_numpy()]
-        absorbed, satellite = _absorb(
+        absorbed, satellite = absorb_satellites(
             model, layout, around, predictor, labels, scores, nodes[carried], nodes
         )
         if changed == 0:
@@ -218,9 +218,14 @@ class _Nodes:
         return self.predictor.signature(self.nodes[source], self.nodes[target], same_line)
 
 
-def _absorb(model, layout, features, predictor, labels, scores, carried, nodes):
+def absorb_satellites(model, layout, features, predictor, labels, scores, carried, nodes):
     """Attach split and far-line satellites to the chains (:mod:`flowtrack.satellites`):
-    any labelled detection may host, only nodes that are not carried may be attached."""
+    any labelled detection may host, only nodes that are not carried may be attached.
+
+    ``labels`` are the chains' tracks per row of ``features`` (−1 none), ``scores`` each
+    track's log-likelihood ratio (nats, by label), ``carried`` and ``nodes`` rows; returns
+    the new labels and the satellite mask (:func:`flowtrack.satellites.absorb`).
+    """
     lane = np.argmax(predictor.lane_prob(np.arange(len(labels))), axis=1)
     candidates = pd.concat(
         [
