@@ -15,6 +15,7 @@ from pathlib import Path
 
 from flowtrack import __version__
 from flowtrack.io import ContractError
+from flowtrack.multicommodity import LP_SOLVERS, InputTooLarge
 from flowtrack.solve import METHODS
 from flowtrack.solvers import SOLVERS
 from flowtrack.windows import OVERLAP_S, WINDOW_S
@@ -122,15 +123,23 @@ def _solve_options(args) -> dict:
     """The chosen method's estimator parameters from the command line."""
     from flowtrack import units
 
-    flow_only = {"--window": args.window, "--overlap": args.overlap, "--solver": args.solver}
-    flow_only["--jobs"] = args.jobs
+    flow_only = {"--window": args.window, "--overlap": args.overlap, "--jobs": args.jobs}
     if args.method != "flow":
         given = [name for name, value in flow_only.items() if value is not None]
         if given:
             raise BadInput(f"{', '.join(given)}: only for --method flow")
+    if args.method == "km":
+        if args.solver is not None:
+            raise BadInput("--solver: only for --method flow or lp")
         return {"motion": args.motion or "cv"}
     if args.motion not in (None, "cv"):
-        raise BadInput("--motion ca: the flow method's track states are constant-velocity")
+        raise BadInput(
+            f"--motion ca: the {args.method} method's track states are constant-velocity"
+        )
+    if args.method == "lp":
+        if args.solver not in (None, *LP_SOLVERS):
+            raise BadInput(f"--solver {args.solver}: --method lp takes {' or '.join(LP_SOLVERS)}")
+        return {"solver": args.solver or "highs"}
     try:
         window = units.duration_s(args.window or f"{WINDOW_S}s")
         overlap = units.duration_s(args.overlap or f"{OVERLAP_S}s")
@@ -184,6 +193,8 @@ def _cmd_solve(args) -> int:
         raise BadInput(str(exc)) from exc
     try:
         estimator.fit(detections, sensors)
+    except InputTooLarge as exc:
+        raise BadInput(str(exc)) from exc
     finally:
         if bar is not None:
             bar.close()
@@ -338,7 +349,9 @@ def build_parser() -> argparse.ArgumentParser:
         choices=list(SOLVERS),
         help="flow: min-cost flow backend (default: the first installed of "
         + ", ".join(SOLVERS)
-        + ")",
+        + "); lp: the LP solver, "
+        + " or ".join(LP_SOLVERS)
+        + " (default highs)",
     )
     p.add_argument(
         "--jobs",
@@ -350,7 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--motion",
         choices=["cv", "ca"],
         help="km: Kalman motion model, constant velocity or constant acceleration (default "
-        "cv); flow tracks are constant-velocity",
+        "cv); flow and lp tracks are constant-velocity",
     )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(run=_cmd_solve)

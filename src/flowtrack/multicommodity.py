@@ -114,6 +114,11 @@ MAX_DETECTIONS = 40_000
 EXTRAPOLATION_SPEED_MPS = 2.0
 """Floor of the end speed at which a corridor is extrapolated beyond a track's ends, m/s."""
 
+
+class InputTooLarge(ValueError):
+    """More detections than the LP is allowed to take (``max_detections``)."""
+
+
 _CHUNK = 1 << 18
 """Commodity links scored at once (bounds the working memory)."""
 
@@ -302,9 +307,10 @@ class CommodityPredictor:
         own = np.flatnonzero(np.isin(chain, labels))
         own = own[np.lexsort((t[own], chain[own]))]
         # Last own detection at or before each pair's time, by one search on (label, t).
+        t0 = float(t.min(initial=0.0))
         stride = float(np.ptp(t)) + 1.0 if n else 1.0
-        own_key = np.searchsorted(labels, chain[own]) * stride + (t[own] - t.min())
-        pair_key = (pairs["commodity"].to_numpy() - 1) * stride + (t[det] - t.min())
+        own_key = np.searchsorted(labels, chain[own]) * stride + (t[own] - t0)
+        pair_key = (pairs["commodity"].to_numpy() - 1) * stride + (t[det] - t0)
         pos = np.searchsorted(own_key, pair_key, side="right") - 1
         same = (pos >= 0) & (chain[own[np.maximum(pos, 0)]] == label)
         last = np.where(same, own[np.maximum(pos, 0)], -1)
@@ -420,7 +426,8 @@ def commodity_links(
             )
         )
     if not kept:
-        return pd.DataFrame({"pair_a": [], "pair_b": [], "kind": [], "cost": []})
+        none = np.zeros(0, dtype=np.int64)
+        return pd.DataFrame({"pair_a": none, "pair_b": none, "kind": none, "cost": none * 1.0})
     return pd.concat(kept, ignore_index=True)
 
 
@@ -458,7 +465,7 @@ def assemble(generic: FlowGraph, pairs: pd.DataFrame, links: pd.DataFrame) -> Mu
     local = np.arange(k.size) - start[k - 1]
     size = np.bincount(k - 1, minlength=n_commodities)
     # Node ids: the generic graph's, then per commodity source, sink, in/out per detection.
-    offset = generic.n_nodes + np.concatenate([[0], np.cumsum(2 * size + 2)[:-1]]).astype(i32)
+    offset = generic.n_nodes + np.concatenate([[0], np.cumsum(2 * size + 2)])[:-1].astype(i32)
     source, sink = offset, offset + 1
     node_in, node_out = offset[k - 1] + 2 + 2 * local, offset[k - 1] + 3 + 2 * local
     la, lb = links["pair_a"].to_numpy(), links["pair_b"].to_numpy()
@@ -638,10 +645,9 @@ def round_solution(
             continue
         rounded[edges] = 1
         taken[lp.tail_det[edges[lp.kind[edges] == EdgeKind.DETECTION]]] = True
-    g_tail, g_head = lp.tail_det[: lp.n_generic], lp.head_det[: lp.n_generic]
-    free = ~((g_tail >= 0) & taken[np.maximum(g_tail, 0)]) & ~(
-        (g_head >= 0) & taken[np.maximum(g_head, 0)]
-    )
+    # Index −1 (a source or sink) reads the appended False.
+    blocked = np.append(taken, False)
+    free = ~blocked[lp.tail_det[: lp.n_generic]] & ~blocked[lp.head_det[: lp.n_generic]]
     keep = np.flatnonzero(free)
     sub = solve_flow(Network.subset(generic, keep), solver)
     rounded[keep] = sub.flow
@@ -707,6 +713,8 @@ class MultiCommodityTracker:
         Track of each detection, −1 false.
     satellite_ : bool array (n_detections,)
     lp_ : MultiCommodityLP
+    graph_ : FlowGraph
+        The new-vehicle commodity's graph (its edges are the LP's first ``lp_.n_generic``).
     lp_flow_ : float array (n_vars,)
         The relaxation's optimal flow.
     flow_ : int64 array (n_vars,)
@@ -770,14 +778,16 @@ class MultiCommodityTracker:
         Raises
         ------
         ValueError
-            For an unknown solver, or more than ``max_detections`` detections.
+            For an unknown solver.
+        InputTooLarge
+            For more than ``max_detections`` detections.
         """
         if self.solver not in LP_SOLVERS:
             raise ValueError(
                 f"unknown LP solver {self.solver!r}; choose from {', '.join(LP_SOLVERS)}"
             )
         if len(detections) > self.max_detections:
-            raise ValueError(
+            raise InputTooLarge(
                 f"method lp solves its input as one window and takes at most "
                 f"{self.max_detections} detections (got {len(detections)}); cut a slice "
                 "(a few minutes of a road) or use --method flow"
@@ -835,7 +845,7 @@ class MultiCommodityTracker:
         )
         done = time.perf_counter()
 
-        self.lp_, self.lp_flow_, self.flow_ = lp, relaxed.flow, flow
+        self.lp_, self.lp_flow_, self.flow_, self.graph_ = lp, relaxed.flow, flow, generic
         self.lp_bound_ = relaxed.bound
         self.objective_ = lp.objective(flow)
         self.gap_ = (

@@ -47,6 +47,13 @@ METHODS: dict[str, Method] = {
             "KMTracker",
             "the paper's one-hop Kuhn-Munkres association with a CV/CA Kalman filter",
         ),
+        Method(
+            "lp",
+            "flowtrack.multicommodity",
+            "MultiCommodityTracker",
+            "the paper's multi-commodity LP for difficult congested slices (one window, "
+            "at most 40,000 detections)",
+        ),
     )
 }
 """Registered methods, in preference order."""
@@ -85,10 +92,10 @@ def solve(
     sensors : DataFrame or Layout
         The sensor layout (``sensor_id, x_m, y_m[, line]``, metres) or its geometry.
     method : str
-        A name in :data:`METHODS` (``"flow"``, the default, or ``"km"``).
+        A name in :data:`METHODS` (``"flow"``, the default, ``"km"`` or ``"lp"``).
     **options
         Parameters of the method's estimator (e.g. ``window_s=60`` for ``"flow"``,
-        ``motion="ca"`` for ``"km"``).
+        ``motion="ca"`` for ``"km"``, ``solver="clarabel"`` for ``"lp"``).
 
     Returns
     -------
