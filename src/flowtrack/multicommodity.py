@@ -27,7 +27,11 @@ calibration) gives the tracks; its clock-corrected features are used throughout.
   source (:func:`flowtrack.tracks.track_states`), predicted to the source's time and updated
   with it as a position measurement; lane and signature (occupancy, per-line strength) as
   :class:`flowtrack.predictors.TrackPredictor` gives them at that own detection; scored by
-  the shared :func:`flowtrack.graph.link_scores`. A link no better for the commodity than
+  the shared :func:`flowtrack.graph.link_scores` — and the commodity takes the better of that
+  score and the link's generic score: otherwise a vehicle would gain by breaking into a new
+  one just to be priced generically where its own prediction is off (after a stop, when it
+  accelerates), and the LP fragments tracks (measured: IDF1 0.842 against 0.869 with the
+  better-of rule on the benchmark slice). A link no better for the commodity than
   exiting at its source and entering at its target (generic costs) is pruned — by the
   commodity's own likelihood; not exact here (the rest of the path would be priced
   differently), unlike in the single-commodity graph.
@@ -383,8 +387,9 @@ def commodity_links(
 
     ``candidates`` are detection pairs ``a → b`` (``a``, ``b``, ``n_missed``, ``kind``); a
     commodity gets those with both ends in its corridor whose score beats exiting at ``a``
-    and entering at ``b`` (the generic graph's costs). Returns ``pair_a``, ``pair_b`` (rows
-    of ``pairs``), ``kind`` and ``cost`` (nats).
+    and entering at ``b`` (the generic graph's costs). A link's score is the better of the
+    commodity's own (``predictor``) and the generic graph's where it has the link. Returns
+    ``pair_a``, ``pair_b`` (rows of ``pairs``), ``kind`` and ``cost`` (nats).
     """
     n = len(features)
     key = pairs["commodity"].to_numpy() * n + pairs["det"].to_numpy()
@@ -401,6 +406,11 @@ def commodity_links(
     link, pa, pb = link[inside], pa[inside], pb[inside]
     rows = predictor.rows(features)
     entry, exit_ = -generic.cost[n : 2 * n], -generic.cost[2 * n : 3 * n]
+    g_links = generic.links()
+    g_key = generic.node_detection(generic.tail[g_links]).astype(np.int64) * n
+    g_key = g_key + generic.node_detection(generic.head[g_links])
+    g_order = np.argsort(g_key, kind="stable")
+    g_key, g_score = g_key[g_order], -generic.cost[g_links][g_order]
     kept = []
     for part in range(0, link.size, _CHUNK):
         sel = slice(part, part + _CHUNK)
@@ -414,6 +424,12 @@ def commodity_links(
             candidates["n_missed"].to_numpy()[link[sel]],
             log_null,
         )["total"].to_numpy()
+        # The better of the commodity's own prediction and the bare-detection one: breaking
+        # a vehicle into a new one must never pay just to be priced generically.
+        query = src.astype(np.int64) * n + tgt
+        pos = np.minimum(np.searchsorted(g_key, query), max(g_key.size - 1, 0))
+        hit = (g_key.size > 0) & (g_key[pos] == query)
+        total = np.where(hit, np.fmax(total, g_score[pos]), total)
         good = np.isfinite(total) & (total > exit_[src] + entry[tgt])
         kept.append(
             pd.DataFrame(
