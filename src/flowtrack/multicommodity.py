@@ -226,8 +226,8 @@ def corridors(
     )
     xs_all, line_all = layout.x_m, layout.line
     q_k, q_s, q_t, q_half = [], [], [], []
-    for k, (lo, hi) in enumerate(zip(*bounds, strict=True)):
-        rows = own[lo:hi]
+    for k, (begin, end) in enumerate(zip(*bounds, strict=True)):
+        rows = own[begin:end]
         # Passing time and lane at each sensor position, from the track's own detections.
         per_x = pd.DataFrame({"x": x[rows], "t": t[rows]}).groupby("x")["t"].mean()
         px, pt = per_x.index.to_numpy(), per_x.to_numpy()
