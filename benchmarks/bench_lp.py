@@ -24,6 +24,10 @@ Methods, each in its own process (its peak resident memory is its own):
 - ``km``: the KM baseline (:class:`flowtrack.km.KMTracker`, CV).
 
 Prints a table and writes ``benchmarks/results/bench_lp.json``. It asserts nothing.
+
+``--scaling`` instead runs ``lp-highs`` alone on slices of 1 to 4 minutes of the same case
+(:data:`SCALING_SLICES`) for the module's size limits, and writes
+``benchmarks/results/bench_lp_scaling.json``.
 """
 
 from __future__ import annotations
@@ -41,29 +45,31 @@ from _results import RESULTS_DIR, machine, write_json
 
 CASE = {"scenario": "stopgo", "duration_s": 240.0, "seed": 0}
 SLICE_S = (60.0, 180.0)
+SCALING_SLICES = ((60.0, 120.0), (60.0, 180.0), (60.0, 240.0), (0.0, 240.0))
 METHODS = ("lp-highs", "lp-clarabel", "flow", "flow-1w", "km")
 SCORES = ("idf1", "track_accuracy", "id_switches", "fragmentations", "false_tracks", "count_error")
 
 
-def load_slice(folder: Path):
-    """(sensors, detections, truth) of the slice: detections with ``t_on`` in ``SLICE_S``."""
+def load_slice(folder: Path, slice_s=SLICE_S):
+    """(sensors, detections, truth) of the detections with ``t_on`` in ``slice_s`` (s)."""
     from flowtrack import io
 
     sensors = io.read_sensors(folder / "sensors.csv")
     detections = io.read_detections(folder / "detections.csv", sensors)
     t = detections["t_on"]
-    detections = detections[(t >= SLICE_S[0]) & (t < SLICE_S[1])].reset_index(drop=True)
+    detections = detections[(t >= slice_s[0]) & (t < slice_s[1])].reset_index(drop=True)
     truth = io.read_truth(folder)
-    kept = truth.detections["det_id"].isin(detections["det_id"])
-    truth = io.Truth(truth.detections[kept].reset_index(drop=True), truth.vehicles, None)
+    kept = truth.detections[truth.detections["det_id"].isin(detections["det_id"])]
+    seen = truth.vehicles["vehicle_id"].isin(kept["vehicle_id"])
+    truth = io.Truth(kept.reset_index(drop=True), truth.vehicles[seen].reset_index(drop=True), None)
     return sensors, detections, truth
 
 
-def run_one(folder: str, method: str) -> dict:
+def run_one(folder: str, method: str, slice_s=SLICE_S) -> dict:
     """Track the slice with one method (in this process) and score it; the row of the table."""
     from flowtrack import metrics, solve
 
-    sensors, detections, truth = load_slice(Path(folder))
+    sensors, detections, truth = load_slice(Path(folder), slice_s)
     start = time.perf_counter()
     if method.startswith("lp-"):
         tracker = solve.tracker("lp", solver=method[3:])
@@ -89,6 +95,7 @@ def run_one(folder: str, method: str) -> dict:
     scores = metrics.evaluate(result, truth, sensors=sensors, detections=detections).to_dict()
     row = {
         "method": method,
+        "slice_s": list(slice_s),
         "detections": len(detections),
         "seconds": seconds,
         **{f"{k}_s": v for k, v in timings.items()},
@@ -121,20 +128,24 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--clarabel-timeout", type=float, default=1800.0, help="seconds given to lp-clarabel"
     )
-    parser.add_argument("--out", type=Path, default=RESULTS_DIR / "bench_lp.json")
-    parser.add_argument("--child", nargs=2, metavar=("FOLDER", "METHOD"), help=argparse.SUPPRESS)
+    parser.add_argument("--scaling", action="store_true", help="lp-highs on 1-4 min slices")
+    parser.add_argument("--out", type=Path, help="result JSON (default by mode)")
+    parser.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
-        print(json.dumps(run_one(*args.child)))
+        folder, method, start, end = args.child
+        print(json.dumps(run_one(folder, method, (float(start), float(end)))))
         return 0
 
     folder = simulated_case("stopgo-240s-seed0", **CASE, **PAPER_ROAD)
+    if args.scaling:
+        return scaling(folder, args.out or RESULTS_DIR / "bench_lp_scaling.json")
     rows = []
     for method in args.methods.split(","):
         timeout = args.clarabel_timeout if method == "lp-clarabel" else None
         try:
             child = subprocess.run(
-                [sys.executable, __file__, "--child", str(folder), method],
+                [sys.executable, __file__, "--child", str(folder), method, *map(str, SLICE_S)],
                 check=True,
                 capture_output=True,
                 text=True,
@@ -187,8 +198,46 @@ def main(argv=None) -> int:
         "case": {**CASE, **PAPER_ROAD, "slice_s": list(SLICE_S)},
         "rows": rows,
     }
-    write_json(args.out, payload)
-    print(f"wrote {args.out}")
+    out = args.out or RESULTS_DIR / "bench_lp.json"
+    write_json(out, payload)
+    print(f"wrote {out}")
+    return 0
+
+
+def scaling(folder: Path, out: Path) -> int:
+    """``lp-highs`` on each of :data:`SCALING_SLICES`, one process each; table and JSON."""
+    rows = []
+    for start, end in SCALING_SLICES:
+        child = subprocess.run(
+            [sys.executable, __file__, "--child", str(folder), "lp-highs", str(start), str(end)],
+            check=True,
+            capture_output=True,
+            text=True,
+        )
+        rows.append(json.loads(child.stdout.strip().splitlines()[-1]))
+        print(", ".join(f"{k}={v}" for k, v in rows[-1].items()), flush=True)
+    header = ("slice s", "detections", "variables", "build s", "solve s", "ms/det", "RSS MiB")
+    print("".join(f"{h:>12}" for h in header))
+    for row in rows:
+        cells = (
+            "{:g}-{:g}".format(*row["slice_s"]),
+            f"{row['detections']:,}",
+            f"{row['variables']:,}",
+            f"{row['build_s']:.1f}",
+            f"{row['solve_s']:.1f}",
+            f"{1000 * row['seconds_per_detection']:.2f}",
+            f"{row['peak_rss_mib']:.0f}",
+        )
+        print("".join(f"{c:>12}" for c in cells))
+    payload = {
+        "benchmark": "multi-commodity LP (HiGHS) size scaling on stopgo slices",
+        "command": "PYTHONPATH=src nice /work/venv/bin/python benchmarks/bench_lp.py --scaling",
+        "machine": machine(),
+        "case": {**CASE, **PAPER_ROAD},
+        "rows": rows,
+    }
+    write_json(out, payload)
+    print(f"wrote {out}")
     return 0
 
 

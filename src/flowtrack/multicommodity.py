@@ -62,17 +62,25 @@ integral LP optimum the repair returns a solution of the same cost.
 
 Notes
 -----
-Size limits, measured on this 2-core machine (``benchmarks/bench_lp.py``; a 2-minute
-``stopgo`` slice of the paper's road: 16,759 detections, 203 tracked commodities):
-about 0.6 M variables and 0.3 M conservation rows (≈ 35 variables per detection), LP
-assembly ≈ 3 s, HiGHS ≈ 25 s (≈ 1.5 ms per detection), Clarabel several minutes;
-peak memory ≈ 1 GiB. The problem grows with detections × commodities per corridor and the
-simplex superlinearly, so :data:`MAX_DETECTIONS` is enforced: the method solves its whole
-input as one window (no sliding windows: the carried-track machinery of
-:mod:`flowtrack.windows` drives :func:`flowtrack.flow.solve_passes`, not this LP) and
-refuses larger inputs with a ``ValueError``; cut a slice first. cvxpy's own work (building
-and canonicalising the problem) is a small part of the time (``timings_["compile"]``), so
-the solvers are called through cvxpy.
+Size limits, measured on this 2-core machine (shared, load 2–6) with HiGHS on ``stopgo``
+slices of the paper's road (``benchmarks/bench_lp.py --scaling``): about 25–30 variables and
+7 conservation rows per detection; 8,000 detections → 0.20 M variables, 10 s in HiGHS,
+0.8 GiB peak; 16,800 → 0.45 M, 20–26 s, 1.4 GiB; 28,000 → 0.84 M, 31–53 s, 2.5 GiB;
+39,600 → 1.18 M, 39–79 s, 3.3 GiB (two runs; the machine's load moves the times up to 2×):
+1–2 ms of HiGHS per detection, about 85 KiB of memory per detection. Clarabel takes about
+10× HiGHS (201–244 s at 16,800). The LP assembly (corridors, commodity costs) takes 1–4 s,
+the first single-commodity solve 1.5–7 s.
+
+:data:`MAX_DETECTIONS` (40,000) is enforced: the method solves its whole input as one
+window — no sliding windows, since the carried-track machinery of :mod:`flowtrack.windows`
+drives :func:`flowtrack.flow.solve_passes`, not this LP — and refuses larger inputs with
+:class:`InputTooLarge`; cut a slice (a few minutes of a road) or use the ``flow`` method.
+
+cvxpy's own work (building and canonicalising the problem, ``timings_["compile"]``) is
+about 10–15 % of HiGHS's time (2.3–3.1 s against 20–24 s at 16,800 detections, 10.6 s
+against 79 s at 39,600); passing the same LP to highspy directly takes 0.5 s at 16,800 but
+leaves the simplex as it is, so the solvers are called through cvxpy, which also gives
+Clarabel through the same code.
 
 Edge costs of a commodity are fixed per edge: a link's price uses the commodity's state
 from its own first-pass detections and the link's source, not the other detections the
@@ -113,7 +121,7 @@ LP_SOLVERS = {"highs": "HIGHS", "clarabel": "CLARABEL"}
 """Backends of the LP: this package's name → cvxpy's."""
 
 MAX_DETECTIONS = 40_000
-"""Largest input solved (see the module Notes): about 1.4 M variables, a minute of HiGHS."""
+"""Largest input solved (see the module Notes): about 1.2 M variables, 80 s of HiGHS, 3.4 GiB."""
 
 EXTRAPOLATION_SPEED_MPS = 2.0
 """Floor of the end speed at which a corridor is extrapolated beyond a track's ends, m/s."""
