@@ -6,7 +6,7 @@ Run from the repository root (niced: the machine is shared)::
     PYTHONPATH=src nice /work/venv/bin/python benchmarks/bench_lp.py --methods lp-highs,flow
 
 Case: ``flowtrack.simulate`` scenario ``stopgo`` on the paper's road (1.64 km, two lanes,
-sensors every 15 m on three lines; ``PAPER_ROAD``), 240 s, seed 0, cached under
+sensors every 15 m on three lines; ``PAPER_ROAD``), 240 s, seed 0 (``--seed``), cached under
 ``$FLOWTRACK_BENCH_CACHE`` or /tmp/flowtrack-bench (never in the repository). The slice is
 the detections with ``t_on`` in [60, 180) s: the first closure of lane 0 (60–120 s), the jam
 it starts and its discharge. Truth is restricted to the slice's detections and scored at the
@@ -23,7 +23,8 @@ Methods, each in its own process (its peak resident memory is its own):
   LP's own first solve);
 - ``km``: the KM baseline (:class:`flowtrack.km.KMTracker`, CV).
 
-Prints a table and writes ``benchmarks/results/bench_lp.json``. It asserts nothing.
+Prints a table and writes ``benchmarks/results/bench_lp.json`` (``bench_lp_seed1.json`` for
+``--seed 1``). It asserts nothing.
 
 ``--scaling`` instead runs ``lp-highs`` alone on slices of 1 to 4 minutes of the same case
 (:data:`SCALING_SLICES`) for the module's size limits, and writes
@@ -43,7 +44,7 @@ from pathlib import Path
 from _cases import PAPER_ROAD, simulated_case
 from _results import RESULTS_DIR, machine, write_json
 
-CASE = {"scenario": "stopgo", "duration_s": 240.0, "seed": 0}
+CASE = {"scenario": "stopgo", "duration_s": 240.0}
 SLICE_S = (60.0, 180.0)
 SCALING_SLICES = ((60.0, 120.0), (60.0, 180.0), (60.0, 240.0), (0.0, 240.0))
 METHODS = ("lp-highs", "lp-clarabel", "flow", "flow-1w", "km")
@@ -128,6 +129,7 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--clarabel-timeout", type=float, default=1800.0, help="seconds given to lp-clarabel"
     )
+    parser.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
     parser.add_argument("--scaling", action="store_true", help="lp-highs on 1-4 min slices")
     parser.add_argument("--out", type=Path, help="result JSON (default by mode)")
     parser.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
@@ -137,9 +139,11 @@ def main(argv=None) -> int:
         print(json.dumps(run_one(folder, method, (float(start), float(end)))))
         return 0
 
-    folder = simulated_case("stopgo-240s-seed0", **CASE, **PAPER_ROAD)
+    folder = simulated_case(f"stopgo-240s-seed{args.seed}", **CASE, seed=args.seed, **PAPER_ROAD)
+    suffix = f"_seed{args.seed}" if args.seed else ""
     if args.scaling:
-        return scaling(folder, args.out or RESULTS_DIR / "bench_lp_scaling.json")
+        out = args.out or RESULTS_DIR / f"bench_lp_scaling{suffix}.json"
+        return scaling(folder, out, args.seed)
     rows = []
     for method in args.methods.split(","):
         timeout = args.clarabel_timeout if method == "lp-clarabel" else None
@@ -195,16 +199,16 @@ def main(argv=None) -> int:
         "benchmark": "multi-commodity LP on a 2-minute stopgo slice vs the flow and KM methods",
         "command": "PYTHONPATH=src nice /work/venv/bin/python benchmarks/bench_lp.py",
         "machine": machine(),
-        "case": {**CASE, **PAPER_ROAD, "slice_s": list(SLICE_S)},
+        "case": {**CASE, "seed": args.seed, **PAPER_ROAD, "slice_s": list(SLICE_S)},
         "rows": rows,
     }
-    out = args.out or RESULTS_DIR / "bench_lp.json"
+    out = args.out or RESULTS_DIR / f"bench_lp{suffix}.json"
     write_json(out, payload)
     print(f"wrote {out}")
     return 0
 
 
-def scaling(folder: Path, out: Path) -> int:
+def scaling(folder: Path, out: Path, seed: int = 0) -> int:
     """``lp-highs`` on each of :data:`SCALING_SLICES`, one process each; table and JSON."""
     rows = []
     for start, end in SCALING_SLICES:
@@ -233,7 +237,7 @@ def scaling(folder: Path, out: Path) -> int:
         "benchmark": "multi-commodity LP (HiGHS) size scaling on stopgo slices",
         "command": "PYTHONPATH=src nice /work/venv/bin/python benchmarks/bench_lp.py --scaling",
         "machine": machine(),
-        "case": {**CASE, **PAPER_ROAD},
+        "case": {**CASE, "seed": seed, **PAPER_ROAD},
         "rows": rows,
     }
     write_json(out, payload)
