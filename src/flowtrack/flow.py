@@ -175,7 +175,7 @@ def solve_passes(
         scores.index = identity[scores.index.to_numpy()]
         # The next pass's null densities read the same features and predictor.
         candidates = satellites.candidates(model, around, layout, predictor)
-        absorbed, satellite = _absorb(labels, candidates, scores, nodes[carried], nodes)
+        absorbed, satellite = absorb_satellites(labels, candidates, scores, nodes[carried], nodes)
         if changed == 0:
             break
     return Passes(
@@ -207,9 +207,15 @@ class _Nodes:
         return self.predictor.signature(self.nodes[source], self.nodes[target], same_line)
 
 
-def _absorb(labels, candidates, scores, carried, nodes):
+def absorb_satellites(labels, candidates, scores, carried, nodes):
     """Attach split and far-line satellites to the chains (:mod:`flowtrack.satellites`):
-    any labelled detection may host, only nodes that are not carried may be attached."""
+    any labelled detection may host, only nodes that are not carried may be attached.
+
+    ``labels`` are the chains' tracks per detection row (−1 none), ``candidates``
+    :func:`flowtrack.satellites.candidates` of those rows, ``scores`` each track's
+    log-likelihood ratio (nats, by label), ``carried`` and ``nodes`` rows; returns the new
+    labels and the satellite mask (:func:`flowtrack.satellites.absorb`).
+    """
     attachable = np.zeros(len(labels), dtype=bool)
     attachable[nodes] = True
     attachable[carried] = False
