@@ -71,7 +71,10 @@ def test_method_params():
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"methods": ("flow", "lp")}, r"unknown method 'lp'; available: flow, km"),
+        (
+            {"methods": ("flow", "hungarian")},
+            r"unknown method 'hungarian'; available: flow, km, lp",
+        ),
         ({"methods": ()}, "no methods"),
         ({"methods": ("km",), "flow": {"n_passes": 1}}, "options for flow"),
         ({"methods": ("km",), "km": {"speed": 3}}, "method 'km'"),
@@ -103,8 +106,10 @@ def test_cli_compare(case_dir, capsys):
     (row,) = json.loads(capsys.readouterr().out)
     assert row["method"] == "km" and 0.5 < row["idf1"] <= 1.0
 
-    assert main(["compare", str(case_dir), "--methods", "flow,lp"]) == EXIT_BAD_INPUT
+    assert main(["compare", str(case_dir), "--methods", "flow,hungarian"]) == EXIT_BAD_INPUT
     err = capsys.readouterr().err
-    assert "unknown method 'lp'; available: flow, km" in err and len(err.splitlines()) == 1
+    assert (
+        "unknown method 'hungarian'; available: flow, km, lp" in err and len(err.splitlines()) == 1
+    )
     assert main(["compare", str(case_dir), "--window=0s"]) == EXIT_BAD_INPUT
     assert "--window" in capsys.readouterr().err
