@@ -28,13 +28,16 @@ def _staged(path: Path) -> Iterator[str]:
 
 
 def machine() -> dict:
-    """Python, NumPy and platform of this run, for a result's JSON."""
+    """Python, NumPy, platform, CPUs and load average (1, 5, 15 min) of this run, for a
+    result's JSON: the machine is shared, so timings are read against its load."""
     import numpy as np
 
     return {
         "python": sys.version.split()[0],
         "numpy": np.__version__,
         "platform": platform.platform(),
+        "cpus": os.cpu_count(),
+        "load_average_1_5_15": list(os.getloadavg()),
     }
 
 

@@ -1,0 +1,75 @@
+"""Run tracking methods on a case with ground truth and score them: the accuracy benchmarks'
+common step (``bench_accuracy``, ``bench_sweep``, ``bench_ngsim``)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+SCORES = (
+    "idf1",
+    "idp",
+    "idr",
+    "track_accuracy",
+    "id_switches",
+    "fragmentations",
+    "false_tracks",
+    "count_error",
+    "speed_mae_mps",
+)
+"""The scores each run reports (names of :class:`flowtrack.metrics.Scores`)."""
+
+
+def known_methods(names: str) -> list[str]:
+    """The methods of a comma-separated list that :data:`flowtrack.solve.METHODS` registers;
+    the others are skipped with a message, so a method added to the registry (e.g. ``lp``)
+    is benchmarked without touching the scripts."""
+    from flowtrack.solve import METHODS
+
+    wanted = [n.strip() for n in names.split(",") if n.strip()]
+    for name in wanted:
+        if name not in METHODS:
+            print(f"skipping method {name!r}: not registered ({', '.join(METHODS)})", flush=True)
+    return [n for n in wanted if n in METHODS]
+
+
+def score_case(folder: Path, method: str, **options) -> dict:
+    """Track the case in ``folder`` with ``method`` (default options unless given) and score
+    it against the case's truth: :data:`SCORES`, ``detections``, ``seconds`` (wall time of
+    the tracker's fit, s) and ``assigned_twice`` (detections in more than one assignment
+    row; 0 for a valid result)."""
+    from flowtrack import io, metrics, solve
+
+    folder = Path(folder)
+    sensors = io.read_sensors(folder / "sensors.csv")
+    detections = io.read_detections(folder / "detections.csv", sensors)
+    truth = io.read_truth(folder)
+    start = time.perf_counter()
+    tracker = solve.tracker(method, **options).fit(detections, sensors)
+    seconds = time.perf_counter() - start
+    result = tracker.result_
+    scores = metrics.evaluate(result, truth, sensors=sensors, detections=detections).to_dict()
+    return {
+        "method": method,
+        "detections": len(detections),
+        "seconds": seconds,
+        "assigned_twice": int(result.assignments["det_id"].duplicated().sum()),
+        **{k: scores[k] for k in SCORES},
+    }
+
+
+def identity_error_ratio(frame: pd.DataFrame, by: list[str], method: str = "flow") -> pd.Series:
+    """``method``'s identity errors (1 − IDF1) as a fraction of KM's, per group of ``by``
+    (rows: one per case and method, with ``method`` and ``idf1`` columns)."""
+    idf1 = frame.pivot_table(index=by, columns="method", values="idf1", aggfunc="mean", sort=False)
+    if method not in idf1 or "km" not in idf1:
+        return pd.Series(np.nan, index=idf1.index, name=f"{method}/km id errors")
+    return ((1.0 - idf1[method]) / (1.0 - idf1["km"])).rename(f"{method}/km id errors")
+
+
+def print_table(frame: pd.DataFrame) -> None:
+    """Print a score table, floats to four decimals."""
+    print(frame.to_string(float_format="{:.4f}".format), flush=True)
