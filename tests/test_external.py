@@ -94,6 +94,23 @@ def test_sumo_fcd_xml_and_csv_agree(tmp_path):
     assert list(veh2["vtype"]) == ["car", "truck"]
 
 
+def test_sumo_fcd_drives_the_sensor_model(tmp_path):
+    # String vehicle ids (SUMO's) go through the truth tables as well as NGSIM's integers.
+    t = np.arange(0.0, 12.01, 0.1)
+    steps = "".join(
+        f'<timestep time="{s:.1f}"><vehicle id="car.{i}" x="{20 * s - 40 * i:.2f}" type="car"'
+        f' speed="20" lane="e0_{i % 2}"/></timestep>'
+        for s in t
+        for i in range(3)
+    )
+    xml = tmp_path / "fcd.xml"
+    xml.write_text(f"<fcd-export>{steps}</fcd-export>")
+    sim = simulate(trajectories=str(xml), layout={"spacing_m": 15.0})
+    assert set(sim.truth.vehicles["vehicle_id"]) == {"car.0", "car.1", "car.2"}
+    seen = sim.truth.detections.loc[sim.truth.detections["kind"] == "vehicle", "vehicle_id"]
+    assert set(seen) == {"car.0", "car.1", "car.2"}
+
+
 @pytest.mark.skipif(not NGSIM_FILE.exists(), reason="shared NGSIM data not present")
 def test_real_ngsim_drives_the_sensor_model():
     sim = simulate(trajectories=str(NGSIM_FILE), duration_s=120.0, layout={"spacing_m": 12.0})

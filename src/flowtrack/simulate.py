@@ -435,7 +435,9 @@ def _truth(tr, vehicles, det, cfg, duration, x_from, x_to, simulated: bool) -> i
     involved = pd.unique(
         np.concatenate([samples["vehicle_id"].to_numpy(), tdet["vehicle_id"].to_numpy()[real]])
     )
-    v = vehicles.set_index("vehicle_id").loc[np.sort(involved.astype(vehicles["vehicle_id"].dtype))]
+    # pd.Index, not numpy: string ids (SUMO) carry a pandas dtype numpy cannot cast to
+    ids = pd.Index(involved).astype(vehicles["vehicle_id"].dtype).sort_values()
+    v = vehicles.set_index("vehicle_id").loc[ids]
     v_label = label(v.index.to_numpy())
     n_det = tdet["vehicle_id"][real].value_counts()
     truth_vehicles = pd.DataFrame(
