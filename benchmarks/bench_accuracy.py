@@ -3,7 +3,7 @@ baseline on simulated cases of the paper's road.
 
 Run from the repository root::
 
-    PYTHONPATH=src nice python benchmarks/bench_accuracy.py            # ~15 min
+    PYTHONPATH=src nice python benchmarks/bench_accuracy.py            # ~5 min
     PYTHONPATH=src nice python benchmarks/bench_accuracy.py --quick    # smoke: 1 seed, 2 min
 
 Cases: the simulator's ``free``, ``dense`` and ``stopgo`` scenarios on the paper's road

@@ -6,7 +6,7 @@ Needs the optional extra ``sumo`` (``pip install -e ".[sumo]"``: the ``eclipse-s
 ships the ``netconvert`` and ``sumo`` binaries and runs offline); without it the script says
 so and exits 0. Run from the repository root::
 
-    PYTHONPATH=src nice python benchmarks/bench_sumo.py                # ~5 min
+    PYTHONPATH=src nice python benchmarks/bench_sumo.py                # ~15 min
     PYTHONPATH=src nice python benchmarks/bench_sumo.py --scenarios free --seeds 1
 
 The network (plain XML through ``netconvert``): an entry edge of 200 m, the measured road of
@@ -18,8 +18,10 @@ mix), SUMO's default Krauss drivers and LC2013 lane changes lasting 4 s
 (``--lanechange.duration``):
 
 - ``free``: 1,500 veh/h/lane;
-- ``bottleneck``: the same demand and a 100 m one-lane stretch at ¾ of the road: the queue
-  it starts grows upstream, stop-and-go.
+- ``signal``: the same demand and a traffic signal at ¾ of the road, red for 35 s of every
+  120 s (less capacity than demand): queues of up to ~400 m that stop and restart, about
+  12 % of the samples below 5 m/s. (A one-lane stretch gave no queue: SUMO holds back the
+  vehicles it cannot insert, so the road downstream of the entrance never jams.)
 
 The SUMO run and the sensor model use ``--seeds`` (default 1,2). Everything generated goes to
 ``$FLOWTRACK_BENCH_CACHE`` (default /tmp/flowtrack-bench)/sumo, never into the repository.
@@ -53,10 +55,12 @@ STEP_S = 0.1
 """SUMO's step and the FCD interval, s."""
 
 SCENARIOS = {
-    "free": {"demand_veh_h_lane": 1500.0, "drop": None},
-    "bottleneck": {"demand_veh_h_lane": 1500.0, "drop": (0.75 * ROAD_M, 100.0)},
+    "free": {"demand_veh_h_lane": 1500.0, "signal": None},
+    "signal": {"demand_veh_h_lane": 1500.0, "signal": (0.75 * ROAD_M, 82.0, 3.0, 35.0)},
 }
-"""Scenario → demand and the one-lane stretch (start along the road, length; m) or None."""
+"""Scenario → demand and the traffic signal (position along the road m; green, yellow, red
+s) or None."""
+
 
 VTYPES = {
     # id: (share, length m, max speed m/s, accel m/s², decel m/s², SUMO vClass)
@@ -84,25 +88,40 @@ def sumo_binaries() -> dict | None:
     return found if len(found) == 2 else None
 
 
-def _network(drop) -> tuple[str, str, list[str]]:
-    """Plain-XML nodes and edges of the road and its edge ids: ``(nodes, edges, ids)``."""
+def _network(signal) -> tuple[str, str, str | None, list[str]]:
+    """Plain-XML nodes, edges and signal program of the road, and its edge ids."""
     xs = [0.0, ENTRY_M]
-    edges = [("entry", 2)]
-    if drop is None:
-        edges.append(("road", 2))
+    edges = ["entry"]
+    if signal is None:
+        edges.append("road")
     else:
-        start, length = drop
-        xs += [ENTRY_M + start, ENTRY_M + start + length]
-        edges += [("road_a", 2), ("road_drop", 1), ("road_b", 2)]
+        xs.append(ENTRY_M + signal[0])
+        edges += ["road_a", "road_b"]
     xs += [ENTRY_M + ROAD_M, ENTRY_M + ROAD_M + EXIT_M]
-    edges.append(("exit", 2))
-    nodes = "\n".join(f'  <node id="n{i}" x="{x:.1f}" y="0.0"/>' for i, x in enumerate(xs))
-    body = "\n".join(
-        f'  <edge id="{name}" from="n{i}" to="n{i + 1}" numLanes="{lanes}" speed="33.3"'
-        f' width="{LANE_WIDTH_M}"/>'
-        for i, (name, lanes) in enumerate(edges)
+    edges.append("exit")
+    lit = signal is not None
+    nodes = "\n".join(
+        f'  <node id="n{i}" x="{x:.1f}" y="0.0"'
+        + (' type="traffic_light"' if lit and i == 2 else "")
+        + "/>"
+        for i, x in enumerate(xs)
     )
-    return f"<nodes>\n{nodes}\n</nodes>\n", f"<edges>\n{body}\n</edges>\n", [e for e, _ in edges]
+    body = "\n".join(
+        f'  <edge id="{name}" from="n{i}" to="n{i + 1}" numLanes="2" speed="33.3"'
+        f' width="{LANE_WIDTH_M}"/>'
+        for i, name in enumerate(edges)
+    )
+    program = None
+    if lit:
+        green, yellow, red = signal[1:]
+        program = (
+            '<tlLogics>\n  <tlLogic id="n2" type="static" programID="0" offset="0">\n'
+            f'    <phase duration="{green:g}" state="GG"/>\n'
+            f'    <phase duration="{yellow:g}" state="yy"/>\n'
+            f'    <phase duration="{red:g}" state="rr"/>\n'
+            "  </tlLogic>\n</tlLogics>\n"
+        )
+    return f"<nodes>\n{nodes}\n</nodes>\n", f"<edges>\n{body}\n</edges>\n", program, edges
 
 
 def _routes(edge_ids: list[str], demand_veh_h_lane: float, end_s: float) -> str:
@@ -129,18 +148,19 @@ def fcd(scenario: str, seed: int, duration_s: float, bins: dict, cache: Path) ->
         return out
     folder.mkdir(parents=True, exist_ok=True)
     spec = SCENARIOS[scenario]
-    nodes, edges, edge_ids = _network(spec["drop"])
+    nodes, edges, program, edge_ids = _network(spec["signal"])
     (folder / "road.nod.xml").write_text(nodes)
     (folder / "road.edg.xml").write_text(edges)
+    netconvert = [bins["netconvert"], "-n", "road.nod.xml", "-e", "road.edg.xml"]
+    if program:
+        (folder / "road.tll.xml").write_text(program)
+        netconvert += ["--tllogic-files", "road.tll.xml"]
     end = WARMUP_S + duration_s
     (folder / "road.rou.xml").write_text(_routes(edge_ids, spec["demand_veh_h_lane"], end))
     measured = [e for e in edge_ids if e.startswith("road")]
     (folder / "measured.txt").write_text("".join(f"edge:{e}\n" for e in measured))
     run = {"check": True, "cwd": folder, "capture_output": True, "text": True}
-    subprocess.run(
-        [bins["netconvert"], "-n", "road.nod.xml", "-e", "road.edg.xml", "-o", "road.net.xml"],
-        **run,
-    )
+    subprocess.run([*netconvert, "-o", "road.net.xml"], **run)
     partial = folder / "fcd.partial.xml.gz"
     subprocess.run(
         [

@@ -2,7 +2,7 @@
 
 Run from the repository root::
 
-    PYTHONPATH=src nice python benchmarks/bench_sweep.py                 # ~15 min
+    PYTHONPATH=src nice python benchmarks/bench_sweep.py                 # ~10 min
     PYTHONPATH=src nice python benchmarks/bench_sweep.py --methods flow,km,lp
 
 Base case: the simulator's ``free`` scenario (1,500 veh/h/lane) on the paper's road (1.64 km,
