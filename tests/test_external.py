@@ -94,6 +94,24 @@ def test_sumo_fcd_xml_and_csv_agree(tmp_path):
     assert list(veh2["vtype"]) == ["car", "truck"]
 
 
+def test_sumo_fcd_rows_without_poslat_ride_the_lane_centre(tmp_path):
+    # posLat appears only from the second vehicle on: earlier rows get none, not a shifted one.
+    xml = tmp_path / "fcd.xml"
+    xml.write_text(
+        '<fcd-export><timestep time="0.0">'
+        '<vehicle id="a" x="10" type="car" speed="20" lane="e0_0"/>'
+        '<vehicle id="b" x="5" type="car" speed="20" lane="e0_1" posLat="0.4"/>'
+        '</timestep><timestep time="1.0">'
+        '<vehicle id="a" x="30" type="car" speed="20" lane="e0_0" posLat="-0.2"/>'
+        "</timestep></fcd-export>"
+    )
+    tr, _ = read_sumo_fcd(xml, lane_width_m=3.0)
+    y = tr.set_index(["vehicle_id", "t"])["y_m"]
+    assert y["a", 0.0] == pytest.approx(0.5 * 3.0)
+    assert y["b", 0.0] == pytest.approx(1.5 * 3.0 + 0.4)
+    assert y["a", 1.0] == pytest.approx(0.5 * 3.0 - 0.2)
+
+
 def test_sumo_fcd_drives_the_sensor_model(tmp_path):
     # String vehicle ids (SUMO's) go through the truth tables as well as NGSIM's integers.
     t = np.arange(0.0, 12.01, 0.1)

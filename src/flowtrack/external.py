@@ -226,8 +226,12 @@ def _read_fcd_xml(path) -> pd.DataFrame:
                     time = elem.get("time")
                 elif event == "end" and elem.tag == "vehicle":
                     attrs = dict(elem.attrib, time=time)
-                    for key in set(rows) | set(attrs):
-                        rows.setdefault(key, [None] * n).append(attrs.get(key))
+                    for key in rows.keys() - attrs.keys():
+                        rows[key].append(None)
+                    for key, value in attrs.items():
+                        if key not in rows:  # a new attribute: absent from the rows before
+                            rows[key] = [None] * n
+                        rows[key].append(value)
                     n += 1
                     elem.clear()
                 elif event == "end" and elem.tag == "timestep":
@@ -275,7 +279,8 @@ def read_sumo_fcd(path, *, lane_width_m: float = 3.2, position: str = "x"):
     t = pd.to_numeric(df["time"]).to_numpy(dtype=float)
     x = pd.to_numeric(df[position]).to_numpy(dtype=float)
     speed = pd.to_numeric(df["speed"]).to_numpy(dtype=float)
-    lat = pd.to_numeric(df["posLat"]).to_numpy(dtype=float) if "posLat" in df else 0.0
+    # A row without posLat (written for some vehicles only) rides its lane centre.
+    lat = pd.to_numeric(df["posLat"]).fillna(0.0).to_numpy(dtype=float) if "posLat" in df else 0.0
     lane = lane.to_numpy(dtype=np.int32)
     y = (lane + 0.5) * lane_width_m + lat
     traj = pd.DataFrame(
