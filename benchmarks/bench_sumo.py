@@ -6,7 +6,7 @@ Needs the optional extra ``sumo`` (``pip install -e ".[sumo]"``: the ``eclipse-s
 ships the ``netconvert`` and ``sumo`` binaries and runs offline); without it the script says
 so and exits 0. Run from the repository root::
 
-    PYTHONPATH=src nice python benchmarks/bench_sumo.py                # ~15 min
+    PYTHONPATH=src nice python benchmarks/bench_sumo.py                # ~1 min
     PYTHONPATH=src nice python benchmarks/bench_sumo.py --scenarios free --seeds 1
 
 The network (plain XML through ``netconvert``): an entry edge of 200 m, the measured road of
