@@ -94,6 +94,41 @@ def test_sumo_fcd_xml_and_csv_agree(tmp_path):
     assert list(veh2["vtype"]) == ["car", "truck"]
 
 
+def test_sumo_fcd_rows_without_poslat_ride_the_lane_centre(tmp_path):
+    # posLat appears only from the second vehicle on: earlier rows get none, not a shifted one.
+    xml = tmp_path / "fcd.xml"
+    xml.write_text(
+        '<fcd-export><timestep time="0.0">'
+        '<vehicle id="a" x="10" type="car" speed="20" lane="e0_0"/>'
+        '<vehicle id="b" x="5" type="car" speed="20" lane="e0_1" posLat="0.4"/>'
+        '</timestep><timestep time="1.0">'
+        '<vehicle id="a" x="30" type="car" speed="20" lane="e0_0" posLat="-0.2"/>'
+        "</timestep></fcd-export>"
+    )
+    tr, _ = read_sumo_fcd(xml, lane_width_m=3.0)
+    y = tr.set_index(["vehicle_id", "t"])["y_m"]
+    assert y["a", 0.0] == pytest.approx(0.5 * 3.0)
+    assert y["b", 0.0] == pytest.approx(1.5 * 3.0 + 0.4)
+    assert y["a", 1.0] == pytest.approx(0.5 * 3.0 - 0.2)
+
+
+def test_sumo_fcd_drives_the_sensor_model(tmp_path):
+    # String vehicle ids (SUMO's) go through the truth tables as well as NGSIM's integers.
+    t = np.arange(0.0, 12.01, 0.1)
+    steps = "".join(
+        f'<timestep time="{s:.1f}"><vehicle id="car.{i}" x="{20 * s - 40 * i:.2f}" type="car"'
+        f' speed="20" lane="e0_{i % 2}"/></timestep>'
+        for s in t
+        for i in range(3)
+    )
+    xml = tmp_path / "fcd.xml"
+    xml.write_text(f"<fcd-export>{steps}</fcd-export>")
+    sim = simulate(trajectories=str(xml), layout={"spacing_m": 15.0})
+    assert set(sim.truth.vehicles["vehicle_id"]) == {"car.0", "car.1", "car.2"}
+    seen = sim.truth.detections.loc[sim.truth.detections["kind"] == "vehicle", "vehicle_id"]
+    assert set(seen) == {"car.0", "car.1", "car.2"}
+
+
 @pytest.mark.skipif(not NGSIM_FILE.exists(), reason="shared NGSIM data not present")
 def test_real_ngsim_drives_the_sensor_model():
     sim = simulate(trajectories=str(NGSIM_FILE), duration_s=120.0, layout={"spacing_m": 12.0})
