@@ -23,17 +23,23 @@ SCORES = (
 """The scores each run reports (names of :class:`flowtrack.metrics.Scores`)."""
 
 
+VARIANTS = {"km-clocks": ("km", {"calibrate_clocks": True})}
+"""Benchmark names for a registered method with other options: ``km-clocks`` is the paper's
+KM given the flow method's clock estimate, so that only the optimisation differs."""
+
+
 def known_methods(names: str) -> list[str]:
-    """The methods of a comma-separated list that :data:`flowtrack.solve.METHODS` registers;
-    the others are skipped with a message, so a method added to the registry (e.g. ``lp``)
-    is benchmarked without touching the scripts."""
+    """The methods of a comma-separated list that :data:`flowtrack.solve.METHODS` registers
+    (or :data:`VARIANTS` names); the others are skipped with a message, so a method added to
+    the registry (e.g. ``lp``) is benchmarked without touching the scripts."""
     from flowtrack.solve import METHODS
 
     wanted = [n.strip() for n in names.split(",") if n.strip()]
+    known = [*METHODS, *VARIANTS]
     for name in wanted:
-        if name not in METHODS:
-            print(f"skipping method {name!r}: not registered ({', '.join(METHODS)})", flush=True)
-    return [n for n in wanted if n in METHODS]
+        if name not in known:
+            print(f"skipping method {name!r}: not registered ({', '.join(known)})", flush=True)
+    return [n for n in wanted if n in known]
 
 
 def score_case(folder: Path, method: str, **options) -> dict:
@@ -47,8 +53,9 @@ def score_case(folder: Path, method: str, **options) -> dict:
     sensors = io.read_sensors(folder / "sensors.csv")
     detections = io.read_detections(folder / "detections.csv", sensors)
     truth = io.read_truth(folder)
+    base, variant = VARIANTS.get(method, (method, {}))
     start = time.perf_counter()
-    tracker = solve.tracker(method, **options).fit(detections, sensors)
+    tracker = solve.tracker(base, **{**variant, **options}).fit(detections, sensors)
     seconds = time.perf_counter() - start
     result = tracker.result_
     scores = metrics.evaluate(result, truth, sensors=sensors, detections=detections).to_dict()

@@ -9,7 +9,8 @@ Run from the repository root::
 Cases: the simulator's ``free``, ``dense`` and ``stopgo`` scenarios on the paper's road
 (1.64 km, two lanes, sensors every 15 m on three lines), 5 minutes each, seeds 1–3, default
 faults; simulated once into ``$FLOWTRACK_BENCH_CACHE`` (default /tmp/flowtrack-bench). Methods
-(``--methods``, default ``flow,km``) with their default options, scored by
+(``--methods``, default ``flow,km,km-clocks``: ``km-clocks`` is KM given the flow method's
+clock estimate, ``_scoring.VARIANTS``) with their default options, scored by
 :func:`flowtrack.metrics.evaluate`: IDF1, IDP, IDR, track accuracy, ID switches,
 fragmentations, false tracks, count error, speed MAE (m/s) and the tracker's wall time (s).
 Prints every run, the mean per scenario and flow's identity errors (1 − IDF1) as a fraction
@@ -33,7 +34,9 @@ SCENARIOS = ("free", "dense", "stopgo")
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--methods", default="flow,km", help="comma-separated method names")
+    parser.add_argument(
+        "--methods", default="flow,km,km-clocks", help="comma-separated method names"
+    )
     parser.add_argument("--seeds", default="1,2,3", help="comma-separated simulator seeds")
     parser.add_argument("--duration", type=float, default=300.0, help="seconds per case")
     parser.add_argument("--quick", action="store_true", help="one seed, 120 s cases (smoke)")

@@ -50,3 +50,13 @@ def test_no_tracks_no_offsets(case_with_a_bad_clock):
     )
     assert not offsets.any()
     assert not tracker.clock_offsets_.any()
+
+
+def test_km_calibrates_its_clocks_only_when_asked(case_with_a_bad_clock):
+    from flowtrack.km import KMTracker
+
+    detections, layout, bad = case_with_a_bad_clock
+    assert not KMTracker().fit(detections, layout).clock_offsets_.any()
+    offsets = KMTracker(calibrate_clocks=True).fit(detections, layout).clock_offsets_
+    assert offsets[bad] == pytest.approx(0.15, abs=0.02)
+    assert np.median(np.abs(np.delete(offsets, bad))) < 0.02

@@ -81,7 +81,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from flowtrack import costs, kalman, tracks
+from flowtrack import clocks, costs, kalman, tracks
 from flowtrack.costs import LinkModel
 from flowtrack.features import MIN_OCCUPANCY_S, detection_features, local_speed
 from flowtrack.layout import Layout
@@ -162,6 +162,11 @@ class KMTracker:
     refit : int
         Self-training passes: after each pass the link model is re-estimated from the result
         with :func:`flowtrack.costs.fit_link_model` and the association run again.
+    calibrate_clocks : bool
+        Not in the paper (default False): after a first association, estimate every sensor's
+        clock offset from its tracks as the flow method does (:mod:`flowtrack.clocks`),
+        remove it from the detection times and associate again; the result's times are
+        corrected. For a comparison in which only the optimisation differs.
 
     Attributes
     ----------
@@ -175,6 +180,8 @@ class KMTracker:
         The link model of the last pass (``model`` unless ``refit`` > 0).
     prefiltered_ : ndarray of bool
         Detections dropped by the pre-processing.
+    clock_offsets_ : ndarray of float (n_sensors,)
+        Estimated clock offset of each sensor, s (zeros unless ``calibrate_clocks``).
     timings_ : dict
         Seconds spent in ``features``, ``prefilter``, ``associate`` (all passes), ``result``,
         and ``total``; ``build`` (features + prefilter) and ``solve`` (associate) as every
@@ -195,6 +202,7 @@ class KMTracker:
         prefilter: bool = True,
         split_gap_m: float | None = SPLIT_GAP_M,
         refit: int = 0,
+        calibrate_clocks: bool = False,
     ):
         self.model = model
         self.motion = motion
@@ -208,6 +216,7 @@ class KMTracker:
         self.prefilter = prefilter
         self.split_gap_m = split_gap_m
         self.refit = refit
+        self.calibrate_clocks = calibrate_clocks
 
     def fit(self, detections: pd.DataFrame, layout: Layout | pd.DataFrame) -> KMTracker:
         """Track the vehicles behind ``detections``.
@@ -236,20 +245,13 @@ class KMTracker:
         feats = detection_features(detections, geo, self.model.effective_length_m)
         timings["features"] = time.perf_counter() - clock
 
-        clock = time.perf_counter()
-        speed = local_speed(feats, v_min_mps=self.model.v_min_mps, v_max_mps=self.model.v_max_mps)
-        drop = np.zeros(len(feats), dtype=bool)
-        if self.prefilter:
-            drop = isolated_detections(feats, geo, self.model, speed)
-        timings["prefilter"] = time.perf_counter() - clock
-
-        clock = time.perf_counter()
-        model = self.model
-        labels = _Association(self, feats, geo, model, speed, ~drop).run()
-        for _ in range(self.refit):
-            model = costs.fit_link_model(feats, geo, labels, base=model)
-            labels = _Association(self, feats, geo, model, speed, ~drop).run()
-        timings["associate"] = time.perf_counter() - clock
+        timings["prefilter"] = timings["associate"] = 0.0
+        self.clock_offsets_ = np.zeros(geo.n_sensors)
+        labels, model, drop = self._associate(feats, geo, timings)
+        if self.calibrate_clocks:
+            self.clock_offsets_ = clocks.estimate_offsets(feats, labels, geo.n_sensors)
+            feats = clocks.corrected_features(feats, self.clock_offsets_)
+            labels, model, drop = self._associate(feats, geo, timings)
 
         clock = time.perf_counter()
         self.labels_ = labels
@@ -265,6 +267,25 @@ class KMTracker:
         timings["solve"] = timings["associate"]
         self.timings_ = timings
         return self
+
+    def _associate(self, feats, geo: Layout, timings: dict):
+        """Pre-filter and associate (with the self-training passes); adds the seconds spent
+        to ``timings``. Returns the labels, the last link model and the dropped mask."""
+        clock = time.perf_counter()
+        speed = local_speed(feats, v_min_mps=self.model.v_min_mps, v_max_mps=self.model.v_max_mps)
+        drop = np.zeros(len(feats), dtype=bool)
+        if self.prefilter:
+            drop = isolated_detections(feats, geo, self.model, speed)
+        timings["prefilter"] += time.perf_counter() - clock
+
+        clock = time.perf_counter()
+        model = self.model
+        labels = _Association(self, feats, geo, model, speed, ~drop).run()
+        for _ in range(self.refit):
+            model = costs.fit_link_model(feats, geo, labels, base=model)
+            labels = _Association(self, feats, geo, model, speed, ~drop).run()
+        timings["associate"] += time.perf_counter() - clock
+        return labels, model, drop
 
     def get_params(self) -> dict:
         """The constructor's parameters (scikit-learn convention)."""
