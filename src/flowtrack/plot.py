@@ -11,6 +11,8 @@ picture is drawn, so the rest of the package works without it.
 
 from __future__ import annotations
 
+import os
+import sys
 from collections.abc import Mapping
 from io import BytesIO
 from pathlib import Path
@@ -47,7 +49,11 @@ def _pyplot():
     try:
         import matplotlib
 
-        matplotlib.use("Agg", force=False)
+        # Headless by default (the CLI writes files), but a backend already chosen, by
+        # MPLBACKEND (which Jupyter kernels set to their inline backend) or by setting pyplot
+        # up first, is kept: switching it would stop a notebook from showing its figures.
+        if not os.environ.get("MPLBACKEND") and "matplotlib.pyplot" not in sys.modules:
+            matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise ImportError("plots need matplotlib: pip install 'flowtrack[plot]'") from exc
