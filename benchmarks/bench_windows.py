@@ -73,7 +73,16 @@ def ensure_case(data: Path, name: str) -> Path:
 
 
 def _peak_mib() -> float:
+    """This process's peak resident memory plus its largest worker's, MiB.
+
+    ``ru_maxrss`` survives ``exec``: a child started by a large parent (one that has just
+    simulated a case) would report the parent's peak, so Linux's own high-water mark of this
+    process image (``VmHWM``) is read where it exists."""
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    status = Path("/proc/self/status")
+    if status.exists():
+        hwm = [line for line in status.read_text().splitlines() if line.startswith("VmHWM:")]
+        own = int(hwm[0].split()[1]) if hwm else own
     worker = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     return (own + worker) / 1024.0
 
@@ -240,7 +249,8 @@ def main(argv=None) -> int:
 
     payload: dict = {
         "benchmark": "bench_windows",
-        "command": "PYTHONPATH=src nice python benchmarks/bench_windows.py " + " ".join(argv or []),
+        "command": "PYTHONPATH=src nice python benchmarks/bench_windows.py "
+        + " ".join(sys.argv[1:] if argv is None else argv),
         "machine": {
             "python": platform.python_version(),
             "cpus": os.cpu_count(),
