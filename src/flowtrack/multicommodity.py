@@ -30,11 +30,11 @@ calibration) gives the tracks; its clock-corrected features are used throughout.
   the shared :func:`flowtrack.graph.link_scores` — and the commodity takes the better of that
   score and the link's generic score: otherwise a vehicle would gain by breaking into a new
   one just to be priced generically where its own prediction is off (after a stop, when it
-  accelerates), and the LP fragments tracks (measured: IDF1 0.842 against 0.869 with the
-  better-of rule on the benchmark slice). A link no better for the commodity than
-  exiting at its source and entering at its target (generic costs) is pruned — by the
-  commodity's own likelihood; not exact here (the rest of the path would be priced
-  differently), unlike in the single-commodity graph.
+  accelerates), and the LP fragments tracks (measured before the clock change of the
+  flow tracker: IDF1 0.842 against 0.869 with the better-of rule on the benchmark slice).
+  A link no better for the commodity than exiting at its source and entering at its target
+  (generic costs) is pruned — by the commodity's own likelihood; not exact here (the rest
+  of the path would be priced differently), unlike in the single-commodity graph.
 - **The new-vehicle commodity** ``k = 0``: the whole single-commodity graph
   (:func:`flowtrack.graph.build_graph`, bare-detection costs, return arc of capacity ``n``):
   any number of vehicles not among the tracked ones. One generic commodity rather than one
