@@ -9,18 +9,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-SCORES = (
-    "idf1",
-    "idp",
-    "idr",
-    "track_accuracy",
-    "id_switches",
-    "fragmentations",
-    "false_tracks",
-    "count_error",
-    "speed_mae_mps",
-)
-"""The scores each run reports (names of :class:`flowtrack.metrics.Scores`)."""
+from flowtrack.compare import SCORES
+
+COLUMNS = ["detections", *SCORES, "seconds"]
+"""What a run's row holds besides its case keys and method, in table order."""
 
 
 VARIANTS = {"km-clocks": ("km", {"calibrate_clocks": True})}
@@ -75,6 +67,22 @@ def identity_error_ratio(frame: pd.DataFrame, by: list[str], method: str = "flow
     if method not in idf1 or "km" not in idf1:
         return pd.Series(np.nan, index=idf1.index, name=f"{method}/km id errors")
     return ((1.0 - idf1[method]) / (1.0 - idf1["km"])).rename(f"{method}/km id errors")
+
+
+def summarise(runs: pd.DataFrame, by: list[str]) -> dict:
+    """Print the mean per ``by`` and method over the runs (rows of :func:`score_case` with
+    ``by`` columns) and flow's identity errors as a fraction of KM's; return both as the
+    JSON fields ``mean`` and ``flow_over_km_identity_errors``."""
+    mean = runs.groupby([*by, "method"], sort=False)[COLUMNS].mean()
+    print("\nMean over seeds")
+    print_table(mean)
+    ratio = identity_error_ratio(runs, by)
+    print("\nflow's identity errors (1 - IDF1) as a fraction of KM's")
+    print_table(ratio.to_frame())
+    return {
+        "mean": mean.reset_index().to_dict(orient="records"),
+        "flow_over_km_identity_errors": {k: float(v) for k, v in ratio.items()},
+    }
 
 
 def print_table(frame: pd.DataFrame) -> None:

@@ -27,7 +27,7 @@ from pathlib import Path
 import pandas as pd
 from _cases import CACHE, PAPER_ROAD, simulated_case
 from _results import RESULTS_DIR, machine, write_json
-from _scoring import SCORES, identity_error_ratio, known_methods, print_table, score_case
+from _scoring import COLUMNS, known_methods, print_table, score_case, summarise
 
 SCENARIOS = ("free", "dense", "stopgo")
 
@@ -60,15 +60,9 @@ def main(argv=None) -> int:
                 print(", ".join(f"{k}={v}" for k, v in rows[-1].items()), flush=True)
 
     runs = pd.DataFrame(rows)
-    columns = ["detections", *SCORES, "seconds"]
     print("\nPer case")
-    print_table(runs.set_index(["scenario", "seed", "method"])[columns])
-    mean = runs.groupby(["scenario", "method"], sort=False)[columns].mean()
-    print("\nMean per scenario")
-    print_table(mean)
-    ratio = identity_error_ratio(runs, ["scenario"]).reindex(list(SCENARIOS))
-    print("\nflow's identity errors (1 - IDF1) as a fraction of KM's")
-    print_table(ratio.to_frame())
+    print_table(runs.set_index(["scenario", "seed", "method"])[COLUMNS])
+    summary = summarise(runs, ["scenario"])
     payload = {
         "benchmark": "bench_accuracy: flow vs KM on simulated cases of the paper's road",
         "command": "PYTHONPATH=src nice python benchmarks/bench_accuracy.py"
@@ -77,8 +71,7 @@ def main(argv=None) -> int:
         "road": PAPER_ROAD,
         "duration_s": duration,
         "seeds": seeds,
-        "mean": mean.reset_index().to_dict(orient="records"),
-        "flow_over_km_identity_errors": {k: float(v) for k, v in ratio.items()},
+        **summary,
         "runs": rows,
     }
     write_json(out, payload)

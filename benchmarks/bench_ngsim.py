@@ -28,7 +28,7 @@ from pathlib import Path
 import pandas as pd
 from _cases import simulated_case
 from _results import RESULTS_DIR, machine, write_json
-from _scoring import SCORES, identity_error_ratio, known_methods, print_table, score_case
+from _scoring import known_methods, score_case, summarise
 
 SHARED = Path(os.environ.get("FLOWTRACK_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 """The shared data folder beside the repository (``$FLOWTRACK_SHARED`` overrides it)."""
@@ -88,14 +88,7 @@ def main(argv=None) -> int:
                 rows.append({"case": name, "seed": seed, **score_case(folder, method)})
                 print(", ".join(f"{k}={v}" for k, v in rows[-1].items()), flush=True)
 
-    runs = pd.DataFrame(rows)
-    columns = ["detections", *SCORES, "seconds"]
-    mean = runs.groupby(["case", "method"], sort=False)[columns].mean()
-    print("\nMean over seeds")
-    print_table(mean)
-    ratio = identity_error_ratio(runs, ["case"])
-    print("\nflow's identity errors (1 - IDF1) as a fraction of KM's")
-    print_table(ratio.to_frame())
+    summary = summarise(pd.DataFrame(rows), ["case"])
     payload = {
         "benchmark": "bench_ngsim: flow vs KM on NGSIM I-80 (Coifman & Li 2017) through the "
         "sensor model",
@@ -105,8 +98,7 @@ def main(argv=None) -> int:
         "duration_s": args.duration,
         "seeds": seeds,
         "cases": {name: CASES[name] for name in args.cases.split(",")},
-        "mean": mean.reset_index().to_dict(orient="records"),
-        "flow_over_km_identity_errors": {k: float(v) for k, v in ratio.items()},
+        **summary,
         "runs": rows,
     }
     write_json(args.out, payload)

@@ -40,7 +40,7 @@ from pathlib import Path
 import pandas as pd
 from _cases import CACHE, simulated_case
 from _results import RESULTS_DIR, machine, write_json
-from _scoring import SCORES, identity_error_ratio, known_methods, print_table, score_case
+from _scoring import known_methods, score_case, summarise
 
 ENTRY_M, ROAD_M, EXIT_M = 200.0, 1640.0, 200.0
 """Edge lengths, m: vehicles reach the measured road already moving and leave it freely."""
@@ -207,14 +207,7 @@ def main(argv=None) -> int:
                 rows.append({"scenario": scenario, "seed": seed, **score_case(folder, method)})
                 print(", ".join(f"{k}={v}" for k, v in rows[-1].items()), flush=True)
 
-    runs = pd.DataFrame(rows)
-    columns = ["detections", *SCORES, "seconds"]
-    mean = runs.groupby(["scenario", "method"], sort=False)[columns].mean()
-    print("\nMean over seeds")
-    print_table(mean)
-    ratio = identity_error_ratio(runs, ["scenario"])
-    print("\nflow's identity errors (1 - IDF1) as a fraction of KM's")
-    print_table(ratio.to_frame())
+    summary = summarise(pd.DataFrame(rows), ["scenario"])
     payload = {
         "benchmark": "bench_sumo: flow vs KM on SUMO trajectories through the sensor model",
         "command": "PYTHONPATH=src nice python benchmarks/bench_sumo.py",
@@ -226,8 +219,7 @@ def main(argv=None) -> int:
         "duration_s": args.duration,
         "seeds": seeds,
         "scenarios": {s: SCENARIOS[s] for s in args.scenarios.split(",")},
-        "mean": mean.reset_index().to_dict(orient="records"),
-        "flow_over_km_identity_errors": {k: float(v) for k, v in ratio.items()},
+        **summary,
         "runs": rows,
     }
     write_json(args.out, payload)

@@ -34,7 +34,7 @@ from pathlib import Path
 import pandas as pd
 from _cases import PAPER_ROAD, simulated_case
 from _results import RESULTS_DIR, machine, save_figure, write_json
-from _scoring import SCORES, identity_error_ratio, known_methods, print_table, score_case
+from _scoring import COLUMNS, identity_error_ratio, known_methods, print_table, score_case
 
 VAN_SHARE = 0.08
 """The default van share, kept while the heavy share moves (cars take the rest)."""
@@ -174,8 +174,7 @@ def main(argv=None) -> int:
                     print(", ".join(f"{k}={v}" for k, v in rows[-1].items()), flush=True)
 
     runs = pd.DataFrame(rows)
-    columns = ["detections", *SCORES, "seconds"]
-    mean = runs.groupby(["factor", "level", "method"], sort=False)[columns].mean().reset_index()
+    mean = runs.groupby(["factor", "level", "method"], sort=False)[COLUMNS].mean().reset_index()
     print("\nMean over seeds")
     print_table(mean.set_index(["factor", "level", "method"]))
     levels = pd.MultiIndex.from_frame(mean[["factor", "level"]].drop_duplicates())

@@ -37,8 +37,7 @@ import pandas as pd
 from flowtrack import io, metrics
 from flowtrack.solve import METHODS, tracker
 
-COLUMNS = (
-    "method",
+SCORES = (
     "idf1",
     "idp",
     "idr",
@@ -48,12 +47,10 @@ COLUMNS = (
     "false_tracks",
     "count_error",
     "speed_mae_mps",
-    "build_s",
-    "solve_s",
-    "total_s",
-    "peak_mib",
-    "base_mib",
 )
+"""The scores of a comparison (names of :class:`flowtrack.metrics.Scores`)."""
+
+COLUMNS = ("method", *SCORES, "build_s", "solve_s", "total_s", "peak_mib", "base_mib")
 """Columns of :func:`compare`'s table, in order."""
 
 
