@@ -27,6 +27,22 @@ def _staged(path: Path) -> Iterator[str]:
         Path(tmp).unlink(missing_ok=True)
 
 
+def peak_rss_mib() -> float:
+    """This process's peak resident memory, MiB.
+
+    Linux's high-water mark of the process image (``VmHWM``) where it exists: ``ru_maxrss``
+    survives ``exec``, so a benchmark child started by a large parent (one that has just
+    simulated a case) would report the parent's peak."""
+    status = Path("/proc/self/status")
+    if status.exists():
+        for line in status.read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def machine() -> dict:
     """Python, NumPy, platform, CPUs and load average (1, 5, 15 min) of this run, for a
     result's JSON: the machine is shared, so timings are read against its load."""

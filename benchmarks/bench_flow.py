@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import resource
 import subprocess
 import sys
 import time
@@ -31,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from _results import peak_rss_mib
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -150,7 +150,6 @@ def run_one(scene: str, size: int, solver: str, case: str | None) -> dict:
     graph = build_graph(detections, layout, model, features=features)
     build = time.perf_counter() - start
     solution = solve_flow(graph, solver)
-    rss_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return {
         "scene": "case" if case else scene,
         "solver": solver,
@@ -163,7 +162,7 @@ def run_one(scene: str, size: int, solver: str, case: str | None) -> dict:
         "tracks": solution.n_tracks,
         "objective_nats": solution.objective,
         "repaired": solution.repaired,
-        "peak_rss_mib": rss_kib / 1024.0,
+        "peak_rss_mib": peak_rss_mib(),
     }
 
 

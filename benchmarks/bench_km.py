@@ -13,7 +13,7 @@ every 15 m on three lines, seed 0, cached under ``$FLOWTRACK_BENCH_CACHE`` or
 - ``paper-90min``: 90 minutes of ``free`` traffic, about a million detections.
 
 Each (case, motion model) runs in its own process, so that its peak resident memory
-(``ru_maxrss``) is its own; the time of :meth:`flowtrack.km.KMTracker.fit` is split into its
+(``_results.peak_rss_mib``) is its own; the time of :meth:`flowtrack.km.KMTracker.fit` is split into its
 stages (``timings_``); reading the CSV files is timed apart. Prints a table and writes
 ``benchmarks/results/bench_km.json``. It measures and asserts nothing.
 """
@@ -22,14 +22,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 from _cases import PAPER_ROAD, simulated_case
-from _results import RESULTS_DIR, machine, write_json
+from _results import RESULTS_DIR, machine, peak_rss_mib, write_json
 
 CASES = {
     "paper-1h": {"scenario": "free", "duration_s": 3600.0},
@@ -59,7 +58,7 @@ def run_one(folder: str, motion: str) -> dict:
         "detections_per_s": n / tracker.timings_["total"],
         "vehicles": summary["vehicles"],
         "tracks": summary["tracks"],
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_rss_mib": peak_rss_mib(),
     }
 
 

@@ -35,14 +35,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 from _cases import PAPER_ROAD, simulated_case
-from _results import RESULTS_DIR, machine, write_json
+from _results import RESULTS_DIR, machine, peak_rss_mib, write_json
 
 CASE = {"scenario": "stopgo", "duration_s": 240.0}
 SLICE_S = (60.0, 180.0)
@@ -103,7 +102,7 @@ def run_one(folder: str, method: str, slice_s=SLICE_S) -> dict:
         **{k: scores[k] for k in SCORES},
         "tracks": int(scores["n_tracks"]),
         "vehicles": int(scores["n_vehicles"]),
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_rss_mib": peak_rss_mib(),
     }
     if method.startswith("lp-"):
         row.update(

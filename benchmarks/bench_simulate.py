@@ -2,7 +2,7 @@
 15 m on the three lane lines ≈ 330 sensors, 1,500 veh/h/lane), 10 minutes and one hour, plus a
 medium `stopgo` case that is also written to benchmarks/out/stopgo-medium for other benchmarks.
 
-Each case runs in its own process so its peak memory (ru_maxrss) is its own. Prints a table and
+Each case runs in its own process so its peak memory is its own. Prints a table and
 writes benchmarks/results/bench_simulate.json. Measures, never asserts.
 
     PYTHONPATH=src nice python benchmarks/bench_simulate.py [--cases paper-10min,paper-1h,...]
@@ -14,11 +14,12 @@ import argparse
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from _results import peak_rss_mib
 
 HERE = Path(__file__).resolve().parent
 CASES = {
@@ -53,7 +54,7 @@ def run_one(name: str) -> dict:
         sim.write(HERE / "out" / name)
         out["write_s"] = round(time.perf_counter() - start, 2)
         out["written_to"] = str((HERE / "out" / name).relative_to(HERE.parent))
-    out["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    out["peak_rss_mib"] = round(peak_rss_mib(), 1)
     return out
 
 

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _results import RESULTS_DIR, write_json
+from _results import RESULTS_DIR, peak_rss_mib, write_json
 
 ROAD = {"length_m": 1640.0, "n_lanes": 2}
 CASES = {
@@ -73,18 +73,9 @@ def ensure_case(data: Path, name: str) -> Path:
 
 
 def _peak_mib() -> float:
-    """This process's peak resident memory plus its largest worker's, MiB.
-
-    ``ru_maxrss`` survives ``exec``: a child started by a large parent (one that has just
-    simulated a case) would report the parent's peak, so Linux's own high-water mark of this
-    process image (``VmHWM``) is read where it exists."""
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    status = Path("/proc/self/status")
-    if status.exists():
-        hwm = [line for line in status.read_text().splitlines() if line.startswith("VmHWM:")]
-        own = int(hwm[0].split()[1]) if hwm else own
+    """This process's peak resident memory plus its largest worker's, MiB."""
     worker = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return (own + worker) / 1024.0
+    return peak_rss_mib() + worker / 1024.0
 
 
 def run_km(folder: str, out: str) -> dict:
