@@ -11,8 +11,10 @@ window from a minute of tracks it is noisy, and it moves with the grid. So the w
 swept twice, as :class:`flowtrack.flow.FlowTracker` passes: once with one pass and true
 times, from whose tracks every sensor's offset is estimated over all the data
 (:func:`flowtrack.clocks.estimate_offsets`), then with the default passes on corrected
-times. On the 10 min ``stopgo`` case this took the grid shift from 2.5 % to 0.8 % of the
-assignments and IDF1 from 0.694 to 0.713, for a quarter more time.
+times. Measured before and after the change: the grid shift on the 10 min ``stopgo`` case
+went from 2.7 % to 0.8 % of the assignments, in about the same time (the windowed fit, 25.8 s
+and 25.7 s; ``benchmarks/bench_windows.py``); IDF1 on ``stopgo`` from 0.798 to 0.804, on
+``dense`` from 0.986 to 0.984 (``benchmarks/bench_accuracy.py``).
 
 Windows
 -------
