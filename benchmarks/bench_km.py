@@ -13,9 +13,9 @@ every 15 m on three lines, seed 0, cached under ``$FLOWTRACK_BENCH_CACHE`` or
 - ``paper-90min``: 90 minutes of ``free`` traffic, about a million detections.
 
 Each (case, motion model) runs in its own process, so that its peak resident memory
-(``_results.peak_rss_mib``) is its own; the time of :meth:`flowtrack.km.KMTracker.fit` is split into its
-stages (``timings_``); reading the CSV files is timed apart. Prints a table and writes
-``benchmarks/results/bench_km.json``. It measures and asserts nothing.
+(``_results.peak_rss_mib``) is its own; the time of :meth:`flowtrack.km.KMTracker.fit` is
+split into its stages (``timings_``); reading the CSV files is timed apart. Prints a table
+and writes ``benchmarks/results/bench_km.json``. It measures and asserts nothing.
 """
 
 from __future__ import annotations
