@@ -15,9 +15,15 @@ COLUMNS = ["detections", *SCORES, "seconds"]
 """What a run's row holds besides its case keys and method, in table order."""
 
 
-VARIANTS = {"km-clocks": ("km", {"calibrate_clocks": True})}
+VARIANTS = {
+    "km-clocks": ("km", {"calibrate_clocks": True}),
+    "flow-1pass": ("flow", {"n_passes": 1}),
+    "flow-2pass": ("flow", {"n_passes": 2}),
+}
 """Benchmark names for a registered method with other options: ``km-clocks`` is the paper's
-KM given the flow method's clock estimate, so that only the optimisation differs."""
+KM given the flow method's clock estimate, so that only the optimisation differs;
+``flow-1pass`` and ``flow-2pass`` are the flow with fewer re-weighting passes, to show what
+each pass buys."""
 
 
 def known_methods(names: str) -> list[str]:

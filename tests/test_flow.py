@@ -92,3 +92,27 @@ def test_unknown_sensor_is_an_error():
     detections.loc[3, "sensor_id"] = "nowhere"
     with pytest.raises(ValueError, match="nowhere"):
         FlowTracker().fit(detections, sensors)
+
+
+def test_track_predictor_reuses_unchanged_tracks_exactly():
+    """A predictor built with the previous pass's predictor gives the same states as one
+    built from scratch, when some tracks changed and others did not."""
+    from flowtrack.predictors import TrackPredictor, _same_tracks
+
+    sensors, detections, truth = make_scene(3, n_vehicles=12)
+    layout = Layout.from_frame(sensors)
+    f = detection_features(detections, layout)
+    old = truth.copy()
+    new = truth.copy()
+    # Cut one vehicle's track in two and merge two others: those tracks changed.
+    v = np.flatnonzero(truth == 2)
+    new[v[v.size // 2 :]] = 100
+    new[truth == 5] = 4
+    same = _same_tracks(old, new)
+    assert not same[truth == 2].any() and not same[(truth == 4) | (truth == 5)].any()
+    assert same[truth == 7].all() and not same[truth < 0].any()
+    first = TrackPredictor(f, layout, LinkModel(), old)
+    reused = TrackPredictor(f, layout, LinkModel(), new, previous=first)
+    fresh = TrackPredictor(f, layout, LinkModel(), new)
+    assert np.array_equal(reused._x, fresh._x) and np.array_equal(reused._P, fresh._P)
+    assert np.array_equal(reused.speed_mps, fresh.speed_mps)

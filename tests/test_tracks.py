@@ -132,3 +132,26 @@ def test_lane_change_is_counted():
     )
     assert result.tracks["lane_changes"].tolist() == [1]
     assert tracks.summarise(result)["vehicles_per_lane"] in ({0: 1}, {1: 1})
+
+
+def test_length_buckets_pad_few_short_tracks_but_not_many():
+    long_ = [200] * 50
+    few_short = tracks._length_buckets(np.array([*long_, 10]))
+    assert np.unique(few_short).size == 1  # one short track is padded with the long ones
+    many_short = tracks._length_buckets(np.array([*long_, *[10] * 500]))
+    assert many_short[0] != many_short[-1]  # 500 short tracks get their own batch
+    assert tracks._length_buckets(np.array([0, 5]))[1] == tracks._length_buckets(np.array([5]))[0]
+
+
+def test_track_states_do_not_depend_on_which_tracks_are_filtered_together():
+    sensors, det = _two_lane_case()
+    lay = layout.Layout.from_frame(sensors)
+    f = features.detection_features(det, lay)
+    number = det["label"].to_numpy()
+    prior = np.full(len(f), 15.0)
+    x, P = tracks.track_states(f, number, prior)
+    for v in (0, 1):
+        alone = np.where(number == v, v, -1)
+        xa, Pa = tracks.track_states(f, alone, prior)
+        assert np.array_equal(xa[number == v], x[number == v])
+        assert np.array_equal(Pa[number == v], P[number == v])

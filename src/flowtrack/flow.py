@@ -170,14 +170,17 @@ def solve_passes(
         identity[fresh] = context.next_id + np.arange(fresh.size)
         labels = context.labels.copy()
         labels[nodes] = np.where(chain >= 0, identity[chain], -1)
-        predictor = TrackPredictor(around, layout, model, labels, speed_mps=prior.speed_mps)
-        scores = track_scores(graph, solution.flow, chain)
-        scores.index = identity[scores.index.to_numpy()]
+        previous = predictor if isinstance(predictor, TrackPredictor) else None
+        predictor = TrackPredictor(
+            around, layout, model, labels, speed_mps=prior.speed_mps, previous=previous
+        )
         # The next pass's null densities read the same features and predictor.
         candidates = satellites.candidates(model, around, layout, predictor)
-        absorbed, satellite = absorb_satellites(labels, candidates, scores, nodes[carried], nodes)
         if changed == 0:
             break
+    scores = track_scores(graph, solution.flow, chain)
+    scores.index = identity[scores.index.to_numpy()]
+    absorbed, satellite = absorb_satellites(labels, candidates, scores, nodes[carried], nodes)
     return Passes(
         graph,
         solution,

@@ -28,6 +28,7 @@ of those discrete models) converts with :func:`white_noise_intensity`.
 
 from __future__ import annotations
 
+from functools import cache
 from math import factorial
 from typing import NamedTuple
 
@@ -57,20 +58,27 @@ STATE_DIM = {"cv": 2, "ca": 3}
 # --------------------------------------------------------------------------- motion models
 
 
-def _kinematic(k: int, dt, q) -> tuple[np.ndarray, np.ndarray]:
-    """F and Q of a chain of ``k`` integrators driven by white noise of intensity ``q``."""
-    dt = np.asarray(dt, dtype=float)
-    q = np.asarray(q, dtype=float)
+@cache
+def _kinematic_terms(k: int) -> tuple[np.ndarray, ...]:
+    """Exponents and coefficients of :func:`_kinematic` for ``k`` integrators."""
     i, j = np.indices((k, k))
     lag = j - i
-    upper = lag >= 0
     fact = np.array([factorial(n) for n in range(2 * k)], dtype=float)
-    F = np.where(upper, dt[..., None, None] ** np.maximum(lag, 0) / fact[np.abs(lag)], 0.0)
+    f_coef = np.where(lag >= 0, 1.0 / fact[np.abs(lag)], 0.0)
     # Q_ij = q h^e / (e (k-1-i)! (k-1-j)!), e = 2k-1-i-j: the integral of F(s) G G' F(s)'.
     e = 2 * k - 1 - i - j
-    coef = 1.0 / (e * fact[k - 1 - i] * fact[k - 1 - j])
-    h = np.abs(dt)[..., None, None]
-    Q = q[..., None, None] * coef * h**e
+    q_coef = 1.0 / (e * fact[k - 1 - i] * fact[k - 1 - j])
+    return np.maximum(lag, 0), f_coef, e, q_coef
+
+
+def _kinematic(k: int, dt, q) -> tuple[np.ndarray, np.ndarray]:
+    """F and Q of a chain of ``k`` integrators driven by white noise of intensity ``q``."""
+    f_pow, f_coef, e, q_coef = _kinematic_terms(k)
+    dt = np.asarray(dt, dtype=float)
+    # Every power of dt up to 2k - 1 at once: F and Q are entries of this table.
+    powers = dt[..., None] ** np.arange(2 * k)
+    F = powers[..., f_pow] * f_coef
+    Q = (np.asarray(q, dtype=float)[..., None, None] * q_coef) * np.abs(powers[..., e])
     return F, Q
 
 
@@ -288,9 +296,15 @@ def update(x, P, z, r) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     seen = np.isfinite(y)
     K = np.where(seen[..., None], P[..., :, 0] / S[..., None], 0.0)
     x = x + K * np.where(seen, y, 0.0)[..., None]
-    A = np.broadcast_to(np.eye(x.shape[-1]), (*K.shape, x.shape[-1])).copy()
-    A[..., :, 0] -= K
-    P = A @ P @ np.swapaxes(A, -1, -2) + r[..., None, None] * K[..., :, None] * K[..., None, :]
+    # Joseph form with A = I − K e₀ᵀ multiplied out by its sparsity. Its first column a
+    # holds 1 − K₀ = r / S, taken as that quotient: after a long gap K₀ → 1 and 1 − K₀
+    # would cancel.
+    a = -K
+    a[..., 0] = np.where(seen, r / S, 1.0)
+    AP = P - K[..., :, None] * P[..., None, 0, :]
+    AP[..., 0, :] = a[..., None, 0] * P[..., 0, :]
+    P = AP[..., :, :1] * a[..., None, :] + r[..., None, None] * K[..., :, None] * K[..., None, :]
+    P[..., :, 1:] += AP[..., :, 1:]
     return x, 0.5 * (P + np.swapaxes(P, -1, -2)), y, S
 
 

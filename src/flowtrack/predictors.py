@@ -50,6 +50,10 @@ class TrackPredictor:
     speed_mps : array, optional
         Speed prior per detection (m/s) for sources in no track and slow tracks, passed to
         :class:`flowtrack.graph.DetectionPrior`; :func:`features.local_speed` if omitted.
+    previous : TrackPredictor, optional
+        A predictor over the same features, speed prior and ``q`` (the previous pass's):
+        the Kalman states of tracks whose members are the same in both labellings are
+        taken from it instead of filtered again (they would be identical).
 
     Notes
     -----
@@ -68,11 +72,13 @@ class TrackPredictor:
         labels: np.ndarray,
         q: float = SMOOTHING_Q,
         speed_mps: np.ndarray | None = None,
+        previous: TrackPredictor | None = None,
     ):
         self.model = model
         self.q = q
         self._prior = DetectionPrior(features, layout, model, speed_mps)
         labels = np.asarray(labels)
+        self.labels = labels
         n = len(features)
         self.tracked = labels >= 0
         rows = np.flatnonzero(self.tracked)
@@ -86,7 +92,12 @@ class TrackPredictor:
         if rows.size == 0:
             return
         t = features["t_on"].to_numpy()[rows]
-        x, P = track_states(features, labels, self.speed_mps, q, smooth=False)
+        same = np.zeros(n, dtype=bool)
+        if previous is not None:
+            same = _same_tracks(previous.labels, labels)
+        x, P = track_states(features, np.where(same, -1, labels), self.speed_mps, q, smooth=False)
+        if previous is not None:
+            x[same], P[same] = previous._x[same], previous._P[same]
         self._x[rows], self._P[rows] = x[rows], P[rows]
         speed = np.maximum(self._x[rows, 1], model.v_min_mps)
         self.speed_mps[rows] = speed
@@ -94,10 +105,13 @@ class TrackPredictor:
         # Causal running statistics along each track in time order.
         order = rows[np.lexsort((t, labels[rows]))]
         group = labels[order]
-        log_occ = pd.Series(np.log(features["occupancy_s"].to_numpy()[order]))
-        recent = log_occ.groupby(group).rolling(OCCUPANCY_MEMORY, min_periods=1)
-        count = recent.count().to_numpy()
-        self._log_occ[order] = recent.mean().to_numpy()
+        # A trailing mean within each track, as differences of one running sum.
+        log_occ = np.log(features["occupancy_s"].to_numpy()[order])
+        pos = np.arange(order.size)
+        lo = np.maximum(pos + 1 - OCCUPANCY_MEMORY, np.searchsorted(group, group, side="left"))
+        count = pos + 1 - lo
+        running = np.r_[0.0, np.cumsum(log_occ)]
+        self._log_occ[order] = (running[pos + 1] - running[lo]) / count
         # The mean of the last few readings: their quantisation noise averages out.
         self._log_occ_var[order] = self._prior.signature(order, order, order >= 0)[1] / count
         line = features["line"].to_numpy()[order]
@@ -158,3 +172,27 @@ class TrackPredictor:
         log_str[idx[known]] = on_line[known]
         same[idx[known]] = True
         return log_occ, occ_var, log_str, str_var, same
+
+
+def _same_tracks(old: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """Per detection: its track under ``new`` has exactly the same members under ``old``
+    (track labels, −1 none; the numbers themselves may differ)."""
+
+    def first_and_size(labels):
+        tracked = labels >= 0
+        group = pd.Series(np.arange(labels.size)[tracked]).groupby(labels[tracked])
+        first = np.full(labels.size, -1, dtype=np.int64)
+        size = np.zeros(labels.size, dtype=np.int64)
+        first[tracked] = group.transform("min").to_numpy()
+        size[tracked] = group.transform("size").to_numpy()
+        return first, size
+
+    (first_old, size_old), (first_new, size_new) = first_and_size(old), first_and_size(new)
+    match = (first_old == first_new) & (size_old == size_new) & (new >= 0)
+    # A track is the same if every member is in the old track of its own first member.
+    rows = np.flatnonzero(new >= 0)
+    _, track = np.unique(new[rows], return_inverse=True)
+    bad = np.bincount(track, weights=~match[rows], minlength=track.max(initial=-1) + 1)
+    same = np.zeros(new.size, dtype=bool)
+    same[rows] = bad[track] == 0
+    return same
