@@ -197,6 +197,7 @@ def link_scores(
     target: np.ndarray,
     n_missed: np.ndarray,
     log_null_density: np.ndarray | None = None,
+    travel: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> pd.DataFrame:
     """Score of each candidate link ``source[e] → target[e]`` (nats, :func:`costs.link_loglik`).
 
@@ -210,6 +211,8 @@ def link_scores(
     log_null_density : array (n_detections,), optional
         Each detection's log density as false or another vehicle's satellite
         (:func:`detection_null_density`); ``log λ_f`` if omitted.
+    travel : (array, array), optional
+        ``predictor.travel(source, dx)`` of the links (s, s²) if computed already.
 
     Returns
     -------
@@ -221,7 +224,7 @@ def link_scores(
     t_on = features["t_on"].to_numpy()
     dx = x[target] - x[source]
     same_line = line[source] == line[target]
-    mean, var = predictor.travel(source, dx)
+    mean, var = predictor.travel(source, dx) if travel is None else travel
     log_occ, occ_var, log_strength, strength_var, same_line = predictor.signature(
         source, target, same_line
     )
@@ -510,11 +513,14 @@ def _candidate_links(
     exit_loglik: np.ndarray,
     entry_floor: float,
 ):
-    """Yield (source, target, n_missed, kind) chunks of detection pairs worth scoring.
+    """Yield (source, target, n_missed, kind, travel mean, travel variance) chunks of
+    detection pairs worth scoring.
 
     Each source detection's targets at the pair's second sensor are those whose ``t_on`` lies
     in the hard travel-time bounds and where the time term can still beat the exact pruning
-    bound; found by one :func:`numpy.searchsorted` on times keyed by sensor.
+    bound; found by one :func:`numpy.searchsorted` on times keyed by sensor. The travel
+    prediction (s, s²) is the source's over the pair's distance, made once per source and
+    sensor pair.
     """
     sensor = features["sensor"].to_numpy().astype(np.int64)
     t_on = features["t_on"].to_numpy(dtype=float)
@@ -561,7 +567,7 @@ def _candidate_links(
         src = np.repeat(q_src, count)
         tgt = order[ragged_arange(first, count)]
         pair = np.repeat(q_pair, count)
-        yield src, tgt, miss[pair], kind[pair]
+        yield src, tgt, miss[pair], kind[pair], np.repeat(mean, count), np.repeat(var, count)
 
 
 def detection_null_density(
@@ -662,8 +668,10 @@ def build_graph(
     kept = []
     for chunk in _candidate_links(model, features, layout, predictor, pairs, exit_, entry_floor):
         for part in range(0, chunk[0].size, _CHUNK):
-            src, tgt, miss, kind = (c[part : part + _CHUNK] for c in chunk)
-            scores = link_scores(model, features, predictor, src, tgt, miss, log_null)
+            src, tgt, miss, kind, mean, var = (c[part : part + _CHUNK] for c in chunk)
+            scores = link_scores(
+                model, features, predictor, src, tgt, miss, log_null, travel=(mean, var)
+            )
             total = scores["total"].to_numpy()
             # Exact pruning: a link no better than an exit and an entry is never optimal.
             good = np.isfinite(total) & (total > exit_[src] + entry[tgt]) & ~is_carried[tgt]
