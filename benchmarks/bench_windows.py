@@ -7,9 +7,11 @@ of ``--jobs 2`` is counted: the peak of this process plus the worker's):
   sensors) for one hour at the simulator's capacity (demand 2,000 veh/h/lane; the entrance
   lets about 1,850 through), read from CSV, tracked with ``WindowedFlowTracker`` (60 s windows,
   20 s overlap), written as the contract's CSV result: read / features / windows (build and
-  solve, summed over windows) / result tables / write, per-window statistics, peak memory;
-  and the KM baseline (``solve.tracker("km")``) end to end on the same case. ``--big`` adds
-  a 4,600 s case of about 1.0 M detections.
+  solve, summed over windows) / result tables / write, per-window statistics, peak memory,
+  and, after the timing, IDF1 and track accuracy against the case's truth (detection level);
+  the defaults, one clock offset per sensor (``one-offset``) and one pass without clocks
+  (``one-pass``); and the KM baseline (``solve.tracker("km")``) end to end on the same case.
+  ``--big`` adds a 4,600 s case of about 1.0 M detections.
 - ``scaling``: the first T seconds of the big case, T chosen for 1e3 … 1e6 detections;
   tracking time (features + windows) against detections, and its log-log slope.
 - ``shift``: a medium ``stopgo`` case (10 min, 1.64 km): the grid moved by half a window;
@@ -90,6 +92,7 @@ def run_km(folder: str, out: str) -> dict:
     fitted = time.perf_counter()
     io.write_result(out, tracker.result_)
     written = time.perf_counter()
+    peak = _peak_mib()
     return {
         "case": Path(folder).name,
         "method": "km",
@@ -98,12 +101,15 @@ def run_km(folder: str, out: str) -> dict:
         "fit_s": fitted - read,
         "write_s": written - fitted,
         "total_s": written - start,
-        "peak_rss_mib": _peak_mib(),
+        "peak_rss_mib": peak,
+        **_identity_scores(folder, tracker.result_, sensors, detections),
     }
 
 
 VARIANTS = {
     "default": {},
+    # One clock offset per sensor over the whole hour (no moving offsets).
+    "one-offset": {"clock_memory": None},
     # The windows and the min-cost flow alone: no re-weighting passes, no clock calibration.
     "one-pass": {"n_passes": 1, "calibrate_clocks": False},
 }
@@ -124,6 +130,7 @@ def run_end_to_end(folder: str, jobs: int, out: str, variant: str = "default") -
     written = time.perf_counter()
     w = tracker.windows_
     solved = w[w["free"] > 0]
+    peak = _peak_mib()
     return {
         "case": Path(folder).name,
         "variant": variant,
@@ -141,8 +148,20 @@ def run_end_to_end(folder: str, jobs: int, out: str, variant: str = "default") -
         "mean_passes": float(solved["passes"].mean()),
         "windows_by_worker": int(w["process"].sum()),
         "tracks": tracker.n_tracks_,
-        "peak_rss_mib": _peak_mib(),
+        "peak_rss_mib": peak,
+        **_identity_scores(folder, tracker.result_, sensors, detections),
     }
+
+
+def _identity_scores(folder, result, sensors, detections) -> dict:
+    """IDF1 and track accuracy against the case's truth (detection level; the
+    position-level metrics would take longer than the tracking), after the timing."""
+    from flowtrack import io, metrics
+
+    truth = io.read_truth(folder)
+    truth = io.Truth(truth.detections, truth.vehicles, None)
+    scores = metrics.evaluate(result, truth, sensors=sensors, detections=detections)
+    return {"idf1": scores.idf1, "track_accuracy": scores.track_accuracy}
 
 
 def _stats(values) -> dict:
@@ -254,7 +273,8 @@ def main(argv=None) -> int:
         names = ["paper-1h", "paper-1m"] if args.big else ["paper-1h"]
         for name in names:
             folder = ensure_case(args.data, name)
-            settings = [("default", jobs) for jobs in args.jobs] + [("one-pass", 1)]
+            settings = [("default", jobs) for jobs in args.jobs]
+            settings += [("one-offset", 1), ("one-pass", 1)]
             for variant, jobs in settings:
                 for _ in range(args.repeat):
                     out = args.data / f"result-{name}-{variant}-{jobs}"
@@ -267,7 +287,7 @@ def main(argv=None) -> int:
                         f"{row['windows_s']:6.2f} (build {row['build_s']:6.2f} solve "
                         f"{row['solve_s']:6.2f})  result {row['result_s']:5.2f}  write "
                         f"{row['write_s']:5.2f}  total {row['total_s']:6.2f} s  peak "
-                        f"{row['peak_rss_mib']:6.0f} MiB",
+                        f"{row['peak_rss_mib']:6.0f} MiB  IDF1 {row['idf1']:.4f}",
                         flush=True,
                     )
         payload["end_to_end"] = rows
@@ -280,7 +300,7 @@ def main(argv=None) -> int:
             print(
                 f"{name:>9} km: {row['detections']:>8} det  read {row['read_s']:5.2f}  fit "
                 f"{row['fit_s']:6.2f}  write {row['write_s']:5.2f}  total {row['total_s']:6.2f} s"
-                f"  peak {row['peak_rss_mib']:6.0f} MiB",
+                f"  peak {row['peak_rss_mib']:6.0f} MiB  IDF1 {row['idf1']:.4f}",
                 flush=True,
             )
         payload["km_end_to_end"] = km

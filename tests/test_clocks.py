@@ -60,3 +60,47 @@ def test_km_calibrates_its_clocks_only_when_asked(case_with_a_bad_clock):
     offsets = KMTracker(calibrate_clocks=True).fit(detections, layout).clock_offsets_
     assert offsets[bad] == pytest.approx(0.15, abs=0.02)
     assert np.median(np.abs(np.delete(offsets, bad))) < 0.02
+
+
+@pytest.fixture(scope="module")
+def case_with_an_outlier_epoch():
+    """Four minutes of free traffic on 300 m, clocks perfect but one sensor 150 ms ahead
+    between two NTP polls, from 80 s to 170 s."""
+    sim = simulate(
+        scenario="free",
+        duration_s=240.0,
+        seed=6,
+        road={"length_m": 300.0},
+        sensing={"clock_sd_s": 0.0, "clock_outlier_rate": 0.0},
+    )
+    layout = Layout.from_frame(sim.sensors)
+    bad = int(np.flatnonzero(layout.line == 1)[6])
+    detections = sim.detections.copy()
+    t = detections["t_on"].to_numpy()
+    hit = (layout.index_of(detections["sensor_id"].to_numpy()) == bad) & (t >= 80) & (t < 170)
+    detections.loc[hit, ["t_on", "t_off"]] += 0.15
+    return detections, layout, bad, hit
+
+
+def test_an_offset_that_moves_is_followed_by_default(case_with_an_outlier_epoch):
+    detections, layout, bad, hit = case_with_an_outlier_epoch
+    at_bad = layout.index_of(detections["sensor_id"].to_numpy()) == bad
+    t = detections["t_on"].to_numpy()
+    settled = (np.abs(t - 80) > 15) & (np.abs(t - 170) > 15)  # away from the two resets
+    # One offset per sensor: the outlier holds for less than half the recording, so the
+    # sensor's median misses it.
+    constant = FlowTracker(n_passes=1, clock_memory=None).fit(detections, layout)
+    constant = constant.detection_offsets_
+    assert np.all(np.abs(constant[hit & settled]) < 0.05)
+    moving = FlowTracker(n_passes=1).fit(detections, layout)  # the default memory
+    offsets = moving.detection_offsets_
+    # Residuals come in steps of half the 66 ms sampling period.
+    np.testing.assert_allclose(offsets[hit & settled], 0.15, atol=0.035)
+    assert np.all(np.abs(offsets[at_bad & ~hit & settled]) < 0.02)
+    # Every other sensor keeps one offset, with a few tens of ms of noise at most.
+    sensor = layout.index_of(detections["sensor_id"].to_numpy())
+    assert all(np.unique(offsets[sensor == s]).size == 1 for s in np.unique(sensor[~at_bad]))
+    assert np.abs(offsets[~at_bad]).max() < 0.07 and np.median(np.abs(offsets[~at_bad])) < 0.02
+    # The result's times are the corrected ones.
+    shift = t - moving.features_["t_on"].to_numpy()
+    np.testing.assert_allclose(shift, offsets)

@@ -286,6 +286,8 @@ def test_cli_solve_flow_is_the_windowed_tracker(case_files, tmp_path, capsys):
         (["--window", "10s", "--overlap", "10s"], "--overlap < --window"),
         (["--method", "km", "--window", "60s"], "--window: only for --method flow"),
         (["--motion", "ca"], "constant-velocity"),
+        (["--clock-memory", "-1"], "--clock-memory must be a number of vehicles >= 0"),
+        (["--method", "km", "--clock-memory", "21"], "--clock-memory: only for --method flow"),
     ],
 )
 def test_cli_solve_rejects_bad_options(case_files, tmp_path, capsys, extra, message):

@@ -123,7 +123,12 @@ def _solve_options(args) -> dict:
     """The chosen method's estimator parameters from the command line."""
     from flowtrack import units
 
-    flow_only = {"--window": args.window, "--overlap": args.overlap, "--jobs": args.jobs}
+    flow_only = {
+        "--window": args.window,
+        "--overlap": args.overlap,
+        "--jobs": args.jobs,
+        "--clock-memory": args.clock_memory,
+    }
     if args.method != "flow":
         given = [name for name, value in flow_only.items() if value is not None]
         if given:
@@ -145,6 +150,8 @@ def _solve_options(args) -> dict:
         overlap = units.duration_s(args.overlap or f"{OVERLAP_S}s")
     except ValueError as exc:
         raise BadInput(str(exc)) from exc
+    if args.clock_memory is not None and args.clock_memory < 0:
+        raise BadInput(f"--clock-memory must be a number of vehicles >= 0, got {args.clock_memory}")
     if not window > 0 or not 0 <= overlap < window:
         raise BadInput(f"need --window > 0 and 0 <= --overlap < --window, got {window}, {overlap}")
     return {
@@ -152,6 +159,7 @@ def _solve_options(args) -> dict:
         "overlap_s": overlap,
         "solver": args.solver,
         "n_jobs": args.jobs or 1,
+        **({} if args.clock_memory is None else {"clock_memory": args.clock_memory or None}),
     }
 
 
@@ -383,6 +391,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         choices=[1, 2],
         help="flow: processes solving windows at once; the result is the same (default 1)",
+    )
+    p.add_argument(
+        "--clock-memory",
+        type=int,
+        metavar="N",
+        help="flow: vehicles at a sensor over which a clock offset that moves (NTP resets) "
+        "is followed as a running median (default 21); 0: one offset per sensor",
     )
     p.add_argument(
         "--motion",

@@ -13,6 +13,16 @@ sensor's offset relative to its neighbours. The median over the vehicles a senso
 estimates it; removing the estimates and measuring again converges to offsets that are
 consistent along the road. Only offsets relative to the road are identifiable: a shift of
 every clock by the same amount changes nothing.
+
+Offsets that move. NTP resets a sensor's offset at every poll, every 64–1024 s, and an outlier
+lasts until the next one: over an hour most sensors have several offsets, and one median over
+the whole recording misses an outlier that holds for a minute. With ``memory`` set, a sensor's
+offset is also followed in time: the running median of the residuals of the ``memory``
+vehicles nearest in time replaces the sensor's overall median where the two differ by more
+than :data:`MIN_DRIFT_S` and by more than :data:`DRIFT_SIGNIFICANCE` standard errors of the
+running median (from the residuals' running median absolute deviation). A median filter keeps
+the steps of an NTP reset sharp. Only vehicles at steady speed measure it
+(:data:`DRIFT_SPEED_MPS`): in queues the residuals follow the waits, not the clocks.
 """
 
 from __future__ import annotations
@@ -36,10 +46,32 @@ SECTION_TOLERANCE_M = 2.0
 MAX_SAME_SECTION = 4
 """Detections of one track at one cross-section stepped over (two lines, split parts)."""
 
+MEMORY = 21
+"""Default vehicles over which a moving offset is followed: at 1,000–2,000 veh/h a sensor's
+lanes bring them in under a minute, shorter than the shortest NTP poll (64 s)."""
+
+MIN_DRIFT_S = 0.05
+"""Least departure (s) of a sensor's running median from its overall median taken as its
+clock having moved: the 50–200 ms outliers, not the 1–20 ms of ordinary NTP offsets nor the
+33 ms steps in which residuals come (half the 66 ms sampling period)."""
+
+DRIFT_SPEED_MPS = 15.0
+"""Only vehicles at least this fast between their neighbouring detections measure a moving
+offset: in queues a vehicle's wait between two sensors makes residuals of seconds, alike for
+the vehicles of one queue, which a running median would take for a clock."""
+
+MIN_SPREAD_S = 0.02
+"""Floor of a residual's standard deviation, s: the sampling quantisation (66 / √12 ms)
+makes the residuals take few values, whose running absolute deviation may be 0."""
+
+DRIFT_SIGNIFICANCE = 4.0
+"""Standard errors of the running median a departure must exceed to be taken."""
+
 
 def _residuals(features: pd.DataFrame, labels: np.ndarray, t: np.ndarray) -> pd.DataFrame:
     """Each tracked detection's time minus its track's time at its position interpolated
-    from the nearest detections before and after it on other sensors."""
+    from the nearest detections before and after it on other sensors (``residual``, s), and
+    the track's mean speed between those two (``speed_mps``)."""
     rows = np.flatnonzero(labels >= 0)
     frame = pd.DataFrame(
         {
@@ -78,11 +110,22 @@ def _residuals(features: pd.DataFrame, labels: np.ndarray, t: np.ndarray) -> pd.
     )
     w = np.where(ok, (x - x[b]) / np.where(x[a] > x[b], x[a] - x[b], 1.0), 0.0)
     expected = tt[b] + w * (tt[a] - tt[b])
-    return pd.DataFrame({"sensor": sensor[ok], "track": track[ok], "residual": (tt - expected)[ok]})
+    return pd.DataFrame(
+        {
+            "row": frame["row"].to_numpy()[ok],
+            "sensor": sensor[ok],
+            "track": track[ok],
+            "residual": (tt - expected)[ok],
+            "speed_mps": ((x[a] - x[b]) / np.maximum(tt[a] - tt[b], 1e-3))[ok],
+        }
+    )
 
 
-def estimate_offsets(features: pd.DataFrame, labels: np.ndarray, n_sensors: int) -> np.ndarray:
-    """Clock offset of every sensor, seconds (positive: its clock runs ahead).
+def estimate_offsets(
+    features: pd.DataFrame, labels: np.ndarray, n_sensors: int, memory: int | None = None
+) -> np.ndarray:
+    """Clock offset of each detection's sensor at the detection's time, seconds (positive: the
+    sensor's clock runs ahead).
 
     Parameters
     ----------
@@ -94,12 +137,16 @@ def estimate_offsets(features: pd.DataFrame, labels: np.ndarray, n_sensors: int)
         (satellites excluded: a split event's second part is late by construction).
     n_sensors : int
         Sensors in the layout.
+    memory : int, optional
+        Vehicles over which a moving offset is followed (see the module docstring); one
+        offset per sensor if omitted.
 
     Returns
     -------
-    float array (n_sensors,)
-        Estimated offsets, s; 0 for sensors that fewer than :data:`MIN_VEHICLES` tracks
-        passed and for estimates below :data:`MIN_OFFSET_S`.
+    float array (n_detections,)
+        Estimated offsets, s; 0 at sensors that fewer than :data:`MIN_VEHICLES` tracks
+        passed and for estimates below :data:`MIN_OFFSET_S`. Without ``memory`` every
+        detection of a sensor has the same one (:func:`sensor_offsets` reads it back).
 
     Notes
     -----
@@ -109,30 +156,82 @@ def estimate_offsets(features: pd.DataFrame, labels: np.ndarray, n_sensors: int)
     shows as a residual of either sign, which the median over vehicles averages out but
     which makes the estimates noisier there.
     """
+    if memory is not None and int(memory) < 1:
+        raise ValueError(f"memory must be a number of vehicles >= 1, got {memory}")
     labels = np.asarray(labels)
-    offsets = np.zeros(n_sensors)
     t = features["t_on"].to_numpy(dtype=float)
-    sensor = features["sensor"].to_numpy()
+    sensor = features["sensor"].to_numpy().astype(np.int64)
+    offsets = np.zeros(n_sensors)
+    drift = np.zeros(t.size)  # each detection's departure from its sensor's offset
     for _ in range(ITERATIONS):
-        corrected = t - offsets[sensor]
-        res = _residuals(features, labels, corrected)
+        res = _residuals(features, labels, t - offsets[sensor] - drift)
+        res = res[np.bincount(res["sensor"], minlength=n_sensors)[res["sensor"]] >= MIN_VEHICLES]
         if res.empty:
             break
-        stats = res.groupby("sensor")["residual"].agg(["median", "size"])
-        stats = stats[stats["size"] >= MIN_VEHICLES]
-        step = np.zeros(n_sensors)
-        step[stats.index.to_numpy()] = stats["median"].to_numpy()
+        median = res.groupby("sensor")["residual"].median()
+        seen = median.index.to_numpy()
         # Remove the common part: only offsets relative to the road are identifiable.
-        seen = stats.index.to_numpy()
-        if seen.size:
-            step[seen] -= np.median(step[seen])
-        offsets += step
+        offsets[seen] += median.to_numpy() - np.median(median.to_numpy())
+        if memory is not None:
+            drift = _drift(res, drift, t, sensor, int(memory))
+    offsets = offsets[sensor] + drift
     offsets[np.abs(offsets) < MIN_OFFSET_S] = 0.0
     return offsets
 
 
+def _drift(res: pd.DataFrame, drift: np.ndarray, t: np.ndarray, sensor: np.ndarray, memory: int):
+    """Each detection's departure from its sensor's offset, s, given the residuals ``res``
+    on times corrected by both: the running median over the ``memory`` vehicles nearest in
+    time of the residuals with only the sensor's offset removed, less their median, at the
+    sensor's nearest residual, where it is significant (:data:`MIN_DRIFT_S`,
+    :data:`DRIFT_SIGNIFICANCE`), else 0."""
+    res = res[res["speed_mps"].to_numpy() >= DRIFT_SPEED_MPS]
+    if res.empty:
+        return np.zeros(t.size)
+    rows = res["row"].to_numpy()
+    order = np.lexsort((t[rows], sensor[rows]))
+    rows = rows[order]
+    residual = res["residual"].to_numpy()[order] + drift[rows]
+    by = sensor[rows]
+    median = pd.Series(residual).groupby(by).median()
+
+    def running_median(values):
+        rolling = pd.Series(values).groupby(by).rolling(memory, center=True, min_periods=1)
+        return rolling.median().reset_index(level=0, drop=True).sort_index().to_numpy()
+
+    local = running_median(residual)
+    spread = np.maximum(1.4826 * running_median(np.abs(residual - local)), MIN_SPREAD_S)
+    # The standard error of a median of m normal values is about 1.25 σ / √m.
+    error = 1.25 * spread / np.sqrt(memory)
+    departure = local - median.reindex(by).to_numpy()
+    significant = (np.abs(departure) > MIN_DRIFT_S) & (
+        np.abs(departure) > DRIFT_SIGNIFICANCE * error
+    )
+    departure = np.where(significant, departure, 0.0)
+    # Every detection of a sensor takes the departure at its sensor's residual nearest in time.
+    stride = float(t.max() - t.min()) + 1.0
+    key = by * stride + (t[rows] - t.min())
+    query = sensor * stride + (t - t.min())
+    after = np.clip(np.searchsorted(key, query), 0, key.size - 1)
+    before = np.clip(after - 1, 0, key.size - 1)
+    nearest = np.where(np.abs(key[after] - query) < np.abs(key[before] - query), after, before)
+    return np.where(by[nearest] == sensor, departure[nearest], 0.0)
+
+
+def sensor_offsets(features: pd.DataFrame, offsets: np.ndarray, n_sensors: int) -> np.ndarray:
+    """Each sensor's median offset over its detections (s; 0 for a sensor without any), from
+    the per-detection ``offsets`` of :func:`estimate_offsets`."""
+    sensor = features["sensor"].to_numpy().astype(np.int64)
+    out = np.zeros(n_sensors)
+    if sensor.size:
+        median = pd.Series(np.asarray(offsets, dtype=float)).groupby(sensor).median()
+        out[median.index.to_numpy()] = median.to_numpy()
+    return out
+
+
 def corrected_features(features: pd.DataFrame, offsets: np.ndarray) -> pd.DataFrame:
-    """The features with each detection's ``t_on`` and ``t_off`` moved by its sensor's
-    estimated offset (s), so that times compare across sensors."""
-    shift = np.asarray(offsets)[features["sensor"].to_numpy()]
+    """The features with each detection's ``t_on`` and ``t_off`` moved back by its estimated
+    clock offset (s, one per detection, :func:`estimate_offsets`), so that times compare
+    across sensors."""
+    shift = np.asarray(offsets, dtype=float)
     return features.assign(t_on=features["t_on"] - shift, t_off=features["t_off"] - shift)

@@ -250,6 +250,10 @@ class FlowTracker:
         Before the passes, track once without re-weighting, estimate every sensor's clock
         offset from those tracks (:mod:`flowtrack.clocks`) and remove it from the detection
         times of the passes and of the result. Default True.
+    clock_memory : int or None
+        Vehicles at a sensor over which a clock offset that moves (NTP resets) is followed
+        (:func:`flowtrack.clocks.estimate_offsets` ``memory``); None: one offset per
+        sensor. Default :data:`flowtrack.clocks.MEMORY` (21).
 
     Attributes
     ----------
@@ -264,7 +268,10 @@ class FlowTracker:
         :func:`flowtrack.features.detection_features` of the detections, times corrected by
         ``clock_offsets_``.
     clock_offsets_ : float array (n_sensors,)
-        Estimated clock offset of each sensor, s (0 where not estimated or not significant).
+        Estimated clock offset of each sensor, s (0 where not estimated or not significant;
+        with ``clock_memory``, the median over the sensor's detections).
+    detection_offsets_ : float array (n_detections,)
+        The clock offset removed from each detection's times, s.
     graph_ : FlowGraph
     solution_ : FlowSolution
     build_time_s_, solve_time_s_ : float
@@ -292,6 +299,7 @@ class FlowTracker:
         window: tuple[float, float] | None = None,
         n_passes: int = 3,
         calibrate_clocks: bool = True,
+        clock_memory: int | None = clocks.MEMORY,
     ):
         self.model = model
         self.solver = solver
@@ -299,6 +307,7 @@ class FlowTracker:
         self.window = window
         self.n_passes = n_passes
         self.calibrate_clocks = calibrate_clocks
+        self.clock_memory = clock_memory
 
     def fit(self, detections: pd.DataFrame, layout: Layout | pd.DataFrame) -> FlowTracker:
         """Track the detections.
@@ -321,13 +330,16 @@ class FlowTracker:
         raw = detection_features(detections, layout, model.effective_length_m)
         settings = {"solver": self.solver, "max_skip": self.max_skip, "window": self.window}
         features_s = time.perf_counter() - start
-        self.clock_offsets_ = np.zeros(layout.n_sensors)
+        self.detection_offsets_ = np.zeros(len(raw))
         stages = []
         if self.calibrate_clocks:
             first = solve_passes(raw, layout, model, n_passes=1, **settings)
             stages.append(first.passes)
-            self.clock_offsets_ = clocks.estimate_offsets(raw, first.chain, layout.n_sensors)
-        self.features_ = clocks.corrected_features(raw, self.clock_offsets_)
+            self.detection_offsets_ = clocks.estimate_offsets(
+                raw, first.chain, layout.n_sensors, self.clock_memory
+            )
+        self.clock_offsets_ = clocks.sensor_offsets(raw, self.detection_offsets_, layout.n_sensors)
+        self.features_ = clocks.corrected_features(raw, self.detection_offsets_)
         found = solve_passes(self.features_, layout, model, n_passes=self.n_passes, **settings)
         stages.append(found.passes)
         self.graph_, self.solution_, self.passes_ = found.graph, found.solution, found.passes

@@ -181,7 +181,8 @@ class KMTracker:
     prefiltered_ : ndarray of bool
         Detections dropped by the pre-processing.
     clock_offsets_ : ndarray of float (n_sensors,)
-        Estimated clock offset of each sensor, s (zeros unless ``calibrate_clocks``).
+        Estimated clock offset of each sensor, s (zeros unless ``calibrate_clocks``; the
+        median over the sensor's detections where its offset moved).
     timings_ : dict
         Seconds spent in ``features``, ``prefilter``, ``associate`` (all passes), ``result``,
         and ``total``; ``build`` (features + prefilter) and ``solve`` (associate) as every
@@ -249,8 +250,9 @@ class KMTracker:
         self.clock_offsets_ = np.zeros(geo.n_sensors)
         labels, model, drop = self._associate(feats, geo, timings)
         if self.calibrate_clocks:
-            self.clock_offsets_ = clocks.estimate_offsets(feats, labels, geo.n_sensors)
-            feats = clocks.corrected_features(feats, self.clock_offsets_)
+            offsets = clocks.estimate_offsets(feats, labels, geo.n_sensors, clocks.MEMORY)
+            self.clock_offsets_ = clocks.sensor_offsets(feats, offsets, geo.n_sensors)
+            feats = clocks.corrected_features(feats, offsets)
             labels, model, drop = self._associate(feats, geo, timings)
 
         clock = time.perf_counter()

@@ -6,10 +6,11 @@ tracker solves windows in time order, each with the whole of
 :func:`flowtrack.flow.solve_passes` (the passes of the re-weighting, satellites), and keeps
 what one decides as the next one's starting point.
 
-Clocks. A sensor's clock offset is a property of the sensor, not of a window: estimated per
-window from a minute of tracks it is noisy, and it moves with the grid. So the windows are
-swept twice, as :class:`flowtrack.flow.FlowTracker` passes: once with one pass and true
-times, from whose tracks every sensor's offset is estimated over all the data
+Clocks. A sensor's clock offset belongs to the sensor, not to a window: it changes only at
+the sensor's NTP polls, minutes apart; estimated per window from a minute of tracks it is
+noisy, and it moves with the grid. So the windows are swept twice, as
+:class:`flowtrack.flow.FlowTracker` passes: once with one pass and true times, from whose
+tracks every sensor's offset is estimated over all the data, followed in time where it moves
 (:func:`flowtrack.clocks.estimate_offsets`), then with the default passes on corrected
 times. Measured before and after the change: the grid shift on the 10 min ``stopgo`` case
 went from 2.7 % to 0.8 % of the assignments, in about the same time (the windowed fit, 25.8 s
@@ -616,6 +617,10 @@ class WindowedFlowTracker:
         Before the windows, sweep them once without re-weighting, estimate every sensor's
         clock offset from all those tracks (:mod:`flowtrack.clocks`) and remove it from the
         detection times of the windows and of the result. Default True.
+    clock_memory : int or None
+        Vehicles at a sensor over which a clock offset that moves (NTP resets) is followed
+        (:func:`flowtrack.clocks.estimate_offsets` ``memory``); None: one offset per
+        sensor. Default :data:`flowtrack.clocks.MEMORY` (21).
     origin_s : float, optional
         Phase of the window grid: a window starts here (s). Default the first ``t_on``.
     n_jobs : int
@@ -636,7 +641,10 @@ class WindowedFlowTracker:
         :func:`flowtrack.features.detection_features` of the detections, times corrected by
         ``clock_offsets_``.
     clock_offsets_ : float array (n_sensors,)
-        Each sensor's clock offset estimated from all the tracks, s (0 if not estimated).
+        Each sensor's clock offset estimated from all the tracks, s (0 if not estimated;
+        with ``clock_memory``, the median over the sensor's detections).
+    detection_offsets_ : float array (n_detections,)
+        The clock offset removed from each detection's times, s.
     windows_ : DataFrame
         One row per window: ``window``, ``start``, ``end``, ``commit`` (s), ``free``
         (detections not committed before it), ``carried`` (heads it received), ``edges``,
@@ -659,6 +667,7 @@ class WindowedFlowTracker:
         max_skip: int = 3,
         n_passes: int = 3,
         calibrate_clocks: bool = True,
+        clock_memory: int | None = clocks.MEMORY,
         origin_s: float | None = None,
         n_jobs: int = 1,
         progress=None,
@@ -670,6 +679,7 @@ class WindowedFlowTracker:
         self.max_skip = max_skip
         self.n_passes = n_passes
         self.calibrate_clocks = calibrate_clocks
+        self.clock_memory = clock_memory
         self.origin_s = origin_s
         self.n_jobs = n_jobs
         self.progress = progress
@@ -699,16 +709,18 @@ class WindowedFlowTracker:
         settings = (model, self.solver, int(self.max_skip))
         grid = (self.window_s, self.overlap_s, self.origin_s)
         featured = time.perf_counter()
-        self.clock_offsets_ = np.zeros(layout.n_sensors)
+        self.detection_offsets_ = np.zeros(len(raw))
         sweeps = []
         if self.calibrate_clocks and len(raw):
             first = _problem(raw, layout, *settings, 1, *grid)
             progress = _halves(self.progress, 0)
             state, records = _run(first, int(self.n_jobs), progress)
             sweeps.append(records)
-            chains = state.chain_labels()
-            self.clock_offsets_ = clocks.estimate_offsets(raw, chains, layout.n_sensors)
-        self.features_ = clocks.corrected_features(raw, self.clock_offsets_)
+            self.detection_offsets_ = clocks.estimate_offsets(
+                raw, state.chain_labels(), layout.n_sensors, self.clock_memory
+            )
+        self.clock_offsets_ = clocks.sensor_offsets(raw, self.detection_offsets_, layout.n_sensors)
+        self.features_ = clocks.corrected_features(raw, self.detection_offsets_)
         p = _problem(self.features_, layout, *settings, int(self.n_passes), *grid)
         progress = _halves(self.progress, 1) if sweeps else self.progress
         state, records = _run(p, int(self.n_jobs), progress)
