@@ -195,9 +195,16 @@ def _drift(res: pd.DataFrame, drift: np.ndarray, t: np.ndarray, sensor: np.ndarr
     by = sensor[rows]
     median = pd.Series(residual).groupby(by).median()
 
+    # One rolling pass over all sensors' residuals laid out ``memory`` NaNs apart, so that no
+    # window spans two sensors (NaNs do not count): a groupby-rolling's result, without its
+    # overhead per sensor.
+    sensor_index = np.cumsum(np.r_[True, by[1:] != by[:-1]]) - 1
+    at = np.arange(by.size) + memory * sensor_index
+    laid = np.full(by.size + memory * (int(sensor_index[-1]) + 1), np.nan)
+
     def running_median(values):
-        rolling = pd.Series(values).groupby(by).rolling(memory, center=True, min_periods=1)
-        return rolling.median().reset_index(level=0, drop=True).sort_index().to_numpy()
+        laid[at] = values
+        return pd.Series(laid).rolling(memory, center=True, min_periods=1).median().to_numpy()[at]
 
     local = running_median(residual)
     spread = np.maximum(1.4826 * running_median(np.abs(residual - local)), MIN_SPREAD_S)

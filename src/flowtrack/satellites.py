@@ -21,7 +21,7 @@ import numpy as np
 import pandas as pd
 
 from flowtrack import costs
-from flowtrack._arrays import ragged_arange
+from flowtrack._arrays import ragged_arange, searchsorted_many
 from flowtrack.costs import LinkModel
 from flowtrack.layout import Layout
 
@@ -100,8 +100,8 @@ def far_candidates(
         )
         half = 4.0 * np.sqrt(var)
         base = q_sensor * stride + (t_on[q_host] - t0 + mean)
-        first = np.searchsorted(key, base - half, side="left")
-        count = np.searchsorted(key, base + half, side="right") - first
+        first, last = searchsorted_many(key, base - half, base + half)
+        count = last - first
         a = np.repeat(q_host, count)
         b = order[ragged_arange(first, count)]
         j = np.repeat(np.arange(q_host.size), count)
