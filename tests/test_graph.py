@@ -198,3 +198,15 @@ def test_bad_max_skip(scene):
     _, layout, detections, _ = scene
     with pytest.raises(ValueError, match="max_skip"):
         build_graph(detections, layout, max_skip=9)
+
+
+def test_searchsorted_many_equals_numpy_in_any_query_order():
+    from flowtrack._arrays import searchsorted_many
+
+    rng = np.random.default_rng(4)
+    keys = np.sort(rng.integers(0, 50, 200)).astype(float)  # with ties
+    low = rng.uniform(-5, 55, 1000)
+    high = low + rng.uniform(0, 10, 1000)
+    first, last = searchsorted_many(keys, low, high)
+    np.testing.assert_array_equal(first, np.searchsorted(keys, low, side="left"))
+    np.testing.assert_array_equal(last, np.searchsorted(keys, high, side="right"))
