@@ -116,3 +116,27 @@ def test_track_predictor_reuses_unchanged_tracks_exactly():
     fresh = TrackPredictor(f, layout, LinkModel(), new)
     assert np.array_equal(reused._x, fresh._x) and np.array_equal(reused._P, fresh._P)
     assert np.array_equal(reused.speed_mps, fresh.speed_mps)
+
+
+def test_a_build_that_reuses_unchanged_links_gives_the_same_graph():
+    from flowtrack.graph import build_graph, build_graph_links
+    from flowtrack.predictors import TrackPredictor
+
+    sensors, detections, truth = make_scene(3, n_vehicles=12)
+    layout = Layout.from_frame(sensors)
+    f = detection_features(detections, layout)
+    changed = truth.copy()
+    v = np.flatnonzero(truth == 2)
+    changed[v[v.size // 2 :]] = 100  # one vehicle's track cut in two
+    first = TrackPredictor(f, layout, LinkModel(), truth)
+    second = TrackPredictor(f, layout, LinkModel(), changed, previous=first)
+    same = second.same_as_previous
+    assert same.any() and not same.all() and not same[truth == 2].any()
+    _, links = build_graph_links(detections, layout, predictor=first, features=f)
+    fresh = build_graph(detections, layout, predictor=second, features=f)
+    reused, _ = build_graph_links(
+        detections, layout, predictor=second, features=f, reuse=(links, same)
+    )
+    for name in ("tail", "head", "capacity", "cost", "cost_int", "kind", "n_missed"):
+        np.testing.assert_array_equal(getattr(reused, name), getattr(fresh, name))
+    np.testing.assert_array_equal(reused.target_lane, fresh.target_lane)

@@ -30,7 +30,7 @@ from flowtrack.features import detection_features
 from flowtrack.graph import (
     DetectionPrior,
     FlowGraph,
-    build_graph,
+    build_graph_links,
     detection_null_density,
     track_labels,
     track_scores,
@@ -135,10 +135,10 @@ def solve_passes(
         context = Context(features, np.arange(n), np.full(n, -1), np.zeros(0, int), 0, None)
     nodes, around = context.nodes, context.features
     prior = DetectionPrior(around, layout, model, context.speed_mps)
-    predictor, chain, labels, rows, candidates = prior, None, None, [], None
+    predictor, chain, labels, rows, candidates, reuse = prior, None, None, [], None, None
     for _ in range(max(int(n_passes), 1)):
         start = time.perf_counter()
-        graph = build_graph(
+        graph, links = build_graph_links(
             features,  # read only to compute features, which are given
             layout,
             model,
@@ -148,6 +148,7 @@ def solve_passes(
             features=features,
             carried=carried,
             log_null=detection_null_density(model, around, layout, predictor, candidates)[nodes],
+            reuse=reuse,
         )
         built = time.perf_counter()
         solution = solve_flow(graph, solver)
@@ -174,6 +175,8 @@ def solve_passes(
         predictor = TrackPredictor(
             around, layout, model, labels, speed_mps=prior.speed_mps, previous=previous
         )
+        # The next graph takes over the links of sources whose predictions did not change.
+        reuse = None if previous is None else (links, predictor.same_as_previous[nodes])
         # The next pass's null densities read the same features and predictor.
         candidates = satellites.candidates(model, around, layout, predictor)
         if changed == 0:

@@ -512,9 +512,10 @@ def _candidate_links(
     pairs: pd.DataFrame,
     exit_loglik: np.ndarray,
     entry_floor: float,
+    sources: np.ndarray | None = None,
 ):
     """Yield (source, target, n_missed, kind, travel mean, travel variance) chunks of
-    detection pairs worth scoring.
+    detection pairs worth scoring, from every detection or from the ``sources`` (bool mask).
 
     Each source detection's targets at the pair's second sensor are those whose ``t_on`` lies
     in the hard travel-time bounds and where the time term can still beat the exact pruning
@@ -547,6 +548,8 @@ def _candidate_links(
             continue
         q_pair = np.repeat(sel, per_pair[sel])
         q_src = order[ragged_arange(block_start[a[sel]], per_pair[sel])]
+        if sources is not None:
+            q_pair, q_src = q_pair[sources[q_src]], q_src[sources[q_src]]
         dx = dx_all[q_pair]
         mean, var = predictor.travel(q_src, dx)
         need = (
@@ -587,6 +590,49 @@ def detection_null_density(
     return costs.null_log_density(
         model, len(features), candidates["satellite"].to_numpy(), candidates["score"].to_numpy()
     )
+
+
+@dataclass(frozen=True)
+class ScoredLinks:
+    """Every candidate link one build scored, before pruning, so that a later build over the
+    same detections takes over the links of sources whose predictions did not change
+    (:func:`build_graph_links` ``reuse``).
+
+    ``score`` is the link's log-likelihood ratio before the target's null density is taken
+    off (nats; :func:`costs.link_loglik` ``total`` with a null density of 0); the others are
+    as in :class:`FlowGraph`.
+    """
+
+    source: np.ndarray
+    target: np.ndarray
+    n_missed: np.ndarray
+    kind: np.ndarray
+    score: np.ndarray
+    target_lane: np.ndarray
+
+    def __getitem__(self, rows) -> ScoredLinks:
+        """The links at ``rows`` (a mask or indices)."""
+        return ScoredLinks(*(a[rows] for a in self._arrays()))
+
+    def _arrays(self):
+        return (self.source, self.target, self.n_missed, self.kind, self.score, self.target_lane)
+
+    @staticmethod
+    def concat(parts: list[ScoredLinks]) -> ScoredLinks:
+        """The links of every part, in order."""
+        if not parts:
+            empty = np.zeros(0, dtype=np.int32)
+            return ScoredLinks(
+                empty,
+                empty,
+                empty.astype(np.int8),
+                empty.astype(np.int8),
+                np.zeros(0),
+                empty.astype(np.int8),
+            )
+        return ScoredLinks(
+            *(np.concatenate(c) for c in zip(*(p._arrays() for p in parts), strict=True))
+        )
 
 
 def build_graph(
@@ -639,6 +685,39 @@ def build_graph(
     -------
     FlowGraph
     """
+    return build_graph_links(
+        detections,
+        layout,
+        model,
+        max_skip=max_skip,
+        window=window,
+        predictor=predictor,
+        features=features,
+        carried=carried,
+        log_null=log_null,
+    )[0]
+
+
+def build_graph_links(
+    detections: pd.DataFrame,
+    layout: Layout,
+    model: LinkModel | None = None,
+    *,
+    max_skip: int = 3,
+    window: tuple[float, float] | None = None,
+    predictor: LinkPredictor | None = None,
+    features: pd.DataFrame | None = None,
+    carried: np.ndarray | None = None,
+    log_null: np.ndarray | None = None,
+    reuse: tuple[ScoredLinks, np.ndarray] | None = None,
+) -> tuple[FlowGraph, ScoredLinks]:
+    """:func:`build_graph`, and the candidate links it scored.
+
+    ``reuse`` is an earlier build's links over the same detections and a mask of the
+    sources whose predictions (travel, lane, signature, speed) are the same under this
+    ``predictor``: their links are taken over instead of searched and scored again, which
+    gives the same graph. The entries, exits, null densities and pruning are this build's.
+    """
     model = model or LinkModel()
     if not 0 <= int(max_skip) <= MAX_SKIP_LIMIT:
         raise ValueError(f"max_skip must be in 0..{MAX_SKIP_LIMIT}, got {max_skip}")
@@ -652,7 +731,7 @@ def build_graph(
     window = (float(window[0]), float(window[1]))
     if n == 0:
         empty = np.zeros(0)
-        return _assemble(n, (empty,) * 6, (empty,) * 4, window, max_skip)
+        return _assemble(n, (empty,) * 6, (empty,) * 4, window, max_skip), ScoredLinks.concat([])
     predictor = predictor or DetectionPrior(features, layout, model)
     if log_null is None:
         log_null = detection_null_density(model, features, layout, predictor)
@@ -665,29 +744,38 @@ def build_graph(
     entry, exit_ = ends[0], ends[1]
     entry_floor = float(costs.entry_loglik(model, np.zeros(1), False)[0])
     pairs = sensor_pairs(layout, int(max_skip))
-    kept = []
-    for chunk in _candidate_links(model, features, layout, predictor, pairs, exit_, entry_floor):
+    parts, fresh = [], None
+    if reuse is not None:
+        old, same = reuse
+        parts.append(old[same[old.source]])
+        fresh = ~same
+    no_null = np.zeros(n)
+    for chunk in _candidate_links(
+        model, features, layout, predictor, pairs, exit_, entry_floor, fresh
+    ):
         for part in range(0, chunk[0].size, _CHUNK):
             src, tgt, miss, kind, mean, var = (c[part : part + _CHUNK] for c in chunk)
             scores = link_scores(
-                model, features, predictor, src, tgt, miss, log_null, travel=(mean, var)
+                model, features, predictor, src, tgt, miss, no_null, travel=(mean, var)
             )
-            total = scores["total"].to_numpy()
-            # Exact pruning: a link no better than an exit and an entry is never optimal.
-            good = np.isfinite(total) & (total > exit_[src] + entry[tgt]) & ~is_carried[tgt]
-            lane = scores["target_lane"].to_numpy()
-            kept.append(
-                (
-                    src[good].astype(np.int32),
-                    tgt[good].astype(np.int32),
-                    miss[good].astype(np.int8),
-                    kind[good].astype(np.int8),
-                    -total[good],
-                    lane[good].astype(np.int8),
+            parts.append(
+                ScoredLinks(
+                    src.astype(np.int32),
+                    tgt.astype(np.int32),
+                    miss.astype(np.int8),
+                    kind.astype(np.int8),
+                    scores["total"].to_numpy(),
+                    scores["target_lane"].to_numpy().astype(np.int8),
                 )
             )
-    links = tuple(np.concatenate([k[i] for k in kept]) if kept else np.zeros(0) for i in range(6))
-    return _assemble(n, links, ends, window, max_skip)
+    scored = ScoredLinks.concat(parts)
+    src, tgt = scored.source, scored.target
+    total = scored.score - log_null[tgt]
+    # Exact pruning: a link no better than an exit and an entry is never optimal.
+    good = np.isfinite(total) & (total > exit_[src] + entry[tgt]) & ~is_carried[tgt]
+    kept = scored[good]
+    links = (kept.source, kept.target, kept.n_missed, kept.kind, -total[good], kept.target_lane)
+    return _assemble(n, links, ends, window, max_skip), scored
 
 
 def _assemble(n, links, ends, window, max_skip) -> FlowGraph:

@@ -53,7 +53,8 @@ class TrackPredictor:
     previous : TrackPredictor, optional
         A predictor over the same features, speed prior and ``q`` (the previous pass's):
         the Kalman states of tracks whose members are the same in both labellings are
-        taken from it instead of filtered again (they would be identical).
+        taken from it instead of filtered again (they would be identical), and
+        ``same_as_previous`` says which predictions are unchanged.
 
     Notes
     -----
@@ -81,6 +82,11 @@ class TrackPredictor:
         self.labels = labels
         n = len(features)
         self.tracked = labels >= 0
+        # Rows whose every prediction is the previous predictor's: the same track, or none
+        # in both (the bare-detection prior).
+        self.same_as_previous = np.zeros(n, dtype=bool)
+        if previous is not None:
+            self.same_as_previous = ~self.tracked & ~previous.tracked
         rows = np.flatnonzero(self.tracked)
         self.speed_mps = self._prior.speed_mps.copy()
         self._x = np.zeros((n, 2))
@@ -95,6 +101,7 @@ class TrackPredictor:
         same = np.zeros(n, dtype=bool)
         if previous is not None:
             same = _same_tracks(previous.labels, labels)
+            self.same_as_previous |= same
         x, P = track_states(features, np.where(same, -1, labels), self.speed_mps, q, smooth=False)
         if previous is not None:
             x[same], P[same] = previous._x[same], previous._P[same]
@@ -105,13 +112,15 @@ class TrackPredictor:
         # Causal running statistics along each track in time order.
         order = rows[np.lexsort((t, labels[rows]))]
         group = labels[order]
-        # A trailing mean within each track, as differences of one running sum.
+        # A trailing mean within each track, summed term by term so that a track's values
+        # do not depend on the other tracks (as a running sum over all of them would).
         log_occ = np.log(features["occupancy_s"].to_numpy()[order])
         pos = np.arange(order.size)
-        lo = np.maximum(pos + 1 - OCCUPANCY_MEMORY, np.searchsorted(group, group, side="left"))
-        count = pos + 1 - lo
-        running = np.r_[0.0, np.cumsum(log_occ)]
-        self._log_occ[order] = (running[pos + 1] - running[lo]) / count
+        count = np.minimum(pos + 1 - np.searchsorted(group, group, side="left"), OCCUPANCY_MEMORY)
+        total = np.zeros(order.size)
+        for back in range(OCCUPANCY_MEMORY):
+            total += np.where(back < count, log_occ[np.maximum(pos - back, 0)], 0.0)
+        self._log_occ[order] = total / count
         # The mean of the last few readings: their quantisation noise averages out.
         self._log_occ_var[order] = self._prior.signature(order, order, order >= 0)[1] / count
         line = features["line"].to_numpy()[order]
