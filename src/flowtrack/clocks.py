@@ -219,7 +219,11 @@ def _drift(res: pd.DataFrame, drift: np.ndarray, t: np.ndarray, sensor: np.ndarr
     stride = float(t.max() - t.min()) + 1.0
     key = by * stride + (t[rows] - t.min())
     query = sensor * stride + (t - t.min())
-    after = np.clip(np.searchsorted(key, query), 0, key.size - 1)
+    # Searched in sorted order: the detections come in time order, the keys by sensor.
+    by_query = np.argsort(query, kind="stable")
+    after = np.empty(query.size, dtype=np.int64)
+    after[by_query] = np.searchsorted(key, query[by_query])
+    after = np.clip(after, 0, key.size - 1)
     before = np.clip(after - 1, 0, key.size - 1)
     nearest = np.where(np.abs(key[after] - query) < np.abs(key[before] - query), after, before)
     return np.where(by[nearest] == sensor, departure[nearest], 0.0)
