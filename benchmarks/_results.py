@@ -57,6 +57,13 @@ def machine() -> dict:
     }
 
 
+def command(script: str, argv=None) -> str:
+    """The command line that reproduces this run of ``script`` (its arguments: ``argv``, or
+    this process's), for a result's JSON."""
+    args = sys.argv[1:] if argv is None else list(argv)
+    return " ".join(["PYTHONPATH=src nice python", f"benchmarks/{script}", *args])
+
+
 def write_json(path, payload: dict) -> Path:
     """Write ``payload`` as indented JSON, atomically."""
     path = Path(path)

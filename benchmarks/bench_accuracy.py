@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pandas as pd
 from _cases import CACHE, PAPER_ROAD, simulated_case
-from _results import RESULTS_DIR, machine, write_json
+from _results import RESULTS_DIR, command, machine, write_json
 from _scoring import COLUMNS, known_methods, print_table, score_case, summarise
 
 SCENARIOS = ("free", "dense", "stopgo")
@@ -65,8 +65,7 @@ def main(argv=None) -> int:
     summary = summarise(runs, ["scenario"])
     payload = {
         "benchmark": "bench_accuracy: flow vs KM on simulated cases of the paper's road",
-        "command": "PYTHONPATH=src nice python benchmarks/bench_accuracy.py"
-        + (" --quick" if args.quick else ""),
+        "command": command("bench_accuracy.py", argv),
         "machine": machine(),
         "road": PAPER_ROAD,
         "duration_s": duration,

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import pandas as pd
 from _cases import simulated_case
-from _results import RESULTS_DIR, machine, write_json
+from _results import RESULTS_DIR, command, machine, write_json
 from _scoring import known_methods, score_case, summarise
 
 SHARED = Path(os.environ.get("FLOWTRACK_SHARED", Path(__file__).resolve().parents[2] / "shared"))
@@ -92,7 +92,7 @@ def main(argv=None) -> int:
     payload = {
         "benchmark": "bench_ngsim: flow vs KM on NGSIM I-80 (Coifman & Li 2017) through the "
         "sensor model",
-        "command": "PYTHONPATH=src nice python benchmarks/bench_ngsim.py",
+        "command": command("bench_ngsim.py", argv),
         "machine": machine(),
         "data": "ngsim-i80-coifman-li-2017/trajectories.csv.gz (../shared)",
         "duration_s": args.duration,

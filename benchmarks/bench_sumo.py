@@ -39,7 +39,7 @@ from pathlib import Path
 
 import pandas as pd
 from _cases import CACHE, simulated_case
-from _results import RESULTS_DIR, machine, write_json
+from _results import RESULTS_DIR, command, machine, write_json
 from _scoring import known_methods, score_case, summarise
 
 ENTRY_M, ROAD_M, EXIT_M = 200.0, 1640.0, 200.0
@@ -210,7 +210,7 @@ def main(argv=None) -> int:
     summary = summarise(pd.DataFrame(rows), ["scenario"])
     payload = {
         "benchmark": "bench_sumo: flow vs KM on SUMO trajectories through the sensor model",
-        "command": "PYTHONPATH=src nice python benchmarks/bench_sumo.py",
+        "command": command("bench_sumo.py", argv),
         "machine": machine(),
         "sumo": subprocess.run(
             [bins["sumo"], "--version"], capture_output=True, text=True

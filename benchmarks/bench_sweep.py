@@ -33,7 +33,7 @@ from pathlib import Path
 
 import pandas as pd
 from _cases import PAPER_ROAD, simulated_case
-from _results import RESULTS_DIR, machine, save_figure, write_json
+from _results import RESULTS_DIR, command, machine, save_figure, write_json
 from _scoring import COLUMNS, identity_error_ratio, known_methods, print_table, score_case
 
 VAN_SHARE = 0.08
@@ -186,7 +186,7 @@ def main(argv=None) -> int:
     plot(mean, args.out.with_suffix(".png"))
     payload = {
         "benchmark": "bench_sweep: IDF1 of each method as one simulator factor moves",
-        "command": "PYTHONPATH=src nice python benchmarks/bench_sweep.py",
+        "command": command("bench_sweep.py", argv),
         "machine": machine(),
         "road": PAPER_ROAD,
         "base": "scenario free, default faults",
