@@ -297,3 +297,17 @@ def test_cli_solve_rejects_bad_options(case_files, tmp_path, capsys, extra, mess
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
     assert not (tmp_path / "o").exists()
+
+
+def test_cli_clock_memory_reaches_the_tracker():
+    """``--clock-memory 0`` is one clock offset per sensor, ``N`` a running median over N,
+    and without the flag the tracker's default stands."""
+    from flowtrack.cli import _solve_options, build_parser
+
+    def options(*extra):
+        args = build_parser().parse_args(["solve", "d.csv", "--layout", "s.csv", "-o", "o", *extra])
+        return _solve_options(args)
+
+    assert options("--clock-memory", "0")["clock_memory"] is None
+    assert options("--clock-memory", "7")["clock_memory"] == 7
+    assert "clock_memory" not in options()
