@@ -41,7 +41,7 @@ import time
 from pathlib import Path
 
 from _cases import PAPER_ROAD, simulated_case
-from _results import RESULTS_DIR, machine, peak_rss_mib, write_json
+from _results import RESULTS_DIR, command, machine, peak_rss_mib, write_json
 
 CASE = {"scenario": "stopgo", "duration_s": 240.0}
 SLICE_S = (60.0, 180.0)
@@ -142,7 +142,7 @@ def main(argv=None) -> int:
     suffix = f"_seed{args.seed}" if args.seed else ""
     if args.scaling:
         out = args.out or RESULTS_DIR / f"bench_lp_scaling{suffix}.json"
-        return scaling(folder, out, args.seed)
+        return scaling(folder, out, args.seed, command("bench_lp.py", argv))
     rows = []
     for method in args.methods.split(","):
         timeout = args.clarabel_timeout if method == "lp-clarabel" else None
@@ -196,7 +196,7 @@ def main(argv=None) -> int:
         print("".join(f"{c:>12}" for c in cells))
     payload = {
         "benchmark": "multi-commodity LP on a 2-minute stopgo slice vs the flow and KM methods",
-        "command": "PYTHONPATH=src nice /work/venv/bin/python benchmarks/bench_lp.py",
+        "command": command("bench_lp.py", argv),
         "machine": machine(),
         "case": {**CASE, "seed": args.seed, **PAPER_ROAD, "slice_s": list(SLICE_S)},
         "rows": rows,
@@ -207,8 +207,9 @@ def main(argv=None) -> int:
     return 0
 
 
-def scaling(folder: Path, out: Path, seed: int = 0) -> int:
-    """``lp-highs`` on each of :data:`SCALING_SLICES`, one process each; table and JSON."""
+def scaling(folder: Path, out: Path, seed: int, run_command: str) -> int:
+    """``lp-highs`` on each of :data:`SCALING_SLICES`, one process each; table and JSON
+    (``run_command``: the command line recorded in it)."""
     rows = []
     for start, end in SCALING_SLICES:
         child = subprocess.run(
@@ -234,7 +235,7 @@ def scaling(folder: Path, out: Path, seed: int = 0) -> int:
         print("".join(f"{c:>12}" for c in cells))
     payload = {
         "benchmark": "multi-commodity LP (HiGHS) size scaling on stopgo slices",
-        "command": "PYTHONPATH=src nice /work/venv/bin/python benchmarks/bench_lp.py --scaling",
+        "command": run_command,
         "machine": machine(),
         "case": {**CASE, "seed": seed, **PAPER_ROAD},
         "rows": rows,

@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -43,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _results import RESULTS_DIR, peak_rss_mib, write_json
+from _results import RESULTS_DIR, command, machine, peak_rss_mib, write_json
 
 ROAD = {"length_m": 1640.0, "n_lanes": 2}
 CASES = {
@@ -259,14 +258,8 @@ def main(argv=None) -> int:
 
     payload: dict = {
         "benchmark": "bench_windows",
-        "command": "PYTHONPATH=src nice python benchmarks/bench_windows.py "
-        + " ".join(sys.argv[1:] if argv is None else argv),
-        "machine": {
-            "python": platform.python_version(),
-            "cpus": os.cpu_count(),
-            "platform": platform.platform(),
-            "load_average_1_5_15": list(os.getloadavg()),
-        },
+        "command": command("bench_windows.py", argv),
+        "machine": machine(),
     }
     if "hour" in args.only:
         rows = []
