@@ -67,8 +67,9 @@ label for label (tested). The speed prior (:func:`flowtrack.features.local_speed
 once over all the data, so a detection's links are priced alike in every window and on
 every grid. How much moving the grid changes is measured by
 ``benchmarks/bench_windows.py``: with one pass the windows stay within the issue's 0.5 %
-on stop-and-go; the default three passes do not converge (a tenth of the detections change
-track from pass to pass), so there the grid moves about 1 % of the assignments.
+on stop-and-go; the default three passes do not converge (on the benchmark's hour no
+window's labels stop changing before the last pass), and there the grid moves about 0.8 %
+of the assignments.
 
 Parallel windows. With ``n_jobs = 2`` a forked worker solves the second half of the grid
 speculatively, starting with nothing carried, while this process solves the first half. The
