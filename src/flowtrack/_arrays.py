@@ -15,14 +15,20 @@ def ragged_arange(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return np.arange(total, dtype=np.int64) - np.repeat(offsets - starts, counts)
 
 
+def searchsorted_unordered(sorted_keys, queries, side="left", order=None) -> np.ndarray:
+    """``np.searchsorted(sorted_keys, queries, side)`` for queries in any order, searched in
+    the order ``order`` (default: sorted): the binary searches then walk the keys forwards,
+    several times faster on large unordered queries."""
+    order = np.argsort(queries, kind="stable") if order is None else order
+    out = np.empty(np.shape(queries), dtype=np.int64)
+    out[order] = np.searchsorted(sorted_keys, queries[order], side=side)
+    return out
+
+
 def searchsorted_many(sorted_keys: np.ndarray, low: np.ndarray, high: np.ndarray):
     """``searchsorted(sorted_keys, low, "left")`` and ``searchsorted(sorted_keys, high,
-    "right")`` for query bounds in any order: the queries are searched in the order of
-    ``low`` (the binary searches then walk the keys forwards, several times faster on large
-    unordered queries), which suits bounds ``low ≤ high`` that are ordered alike."""
+    "right")`` for query bounds in any order, both searched in the order of ``low``, which
+    suits bounds ``low ≤ high`` that are ordered alike."""
     order = np.argsort(low, kind="stable")
-    first = np.empty(low.size, dtype=np.int64)
-    last = np.empty(high.size, dtype=np.int64)
-    first[order] = np.searchsorted(sorted_keys, low[order], side="left")
-    last[order] = np.searchsorted(sorted_keys, high[order], side="right")
-    return first, last
+    first = searchsorted_unordered(sorted_keys, low, "left", order)
+    return first, searchsorted_unordered(sorted_keys, high, "right", order)

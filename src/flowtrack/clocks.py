@@ -30,6 +30,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from flowtrack._arrays import searchsorted_unordered
+
 MIN_VEHICLES = 10
 """Tracks that must have passed a sensor before its offset is estimated."""
 
@@ -114,7 +116,6 @@ def _residuals(features: pd.DataFrame, labels: np.ndarray, t: np.ndarray) -> pd.
         {
             "row": frame["row"].to_numpy()[ok],
             "sensor": sensor[ok],
-            "track": track[ok],
             "residual": (tt - expected)[ok],
             "speed_mps": ((x[a] - x[b]) / np.maximum(tt[a] - tt[b], 1e-3))[ok],
         }
@@ -219,11 +220,8 @@ def _drift(res: pd.DataFrame, drift: np.ndarray, t: np.ndarray, sensor: np.ndarr
     stride = float(t.max() - t.min()) + 1.0
     key = by * stride + (t[rows] - t.min())
     query = sensor * stride + (t - t.min())
-    # Searched in sorted order: the detections come in time order, the keys by sensor.
-    by_query = np.argsort(query, kind="stable")
-    after = np.empty(query.size, dtype=np.int64)
-    after[by_query] = np.searchsorted(key, query[by_query])
-    after = np.clip(after, 0, key.size - 1)
+    # The detections come in time order, the keys by sensor.
+    after = np.clip(searchsorted_unordered(key, query), 0, key.size - 1)
     before = np.clip(after - 1, 0, key.size - 1)
     nearest = np.where(np.abs(key[after] - query) < np.abs(key[before] - query), after, before)
     return np.where(by[nearest] == sensor, departure[nearest], 0.0)
