@@ -8,8 +8,10 @@ Synthetic tracks (ragged, 100–300 detections, a cross-section every 7.5 m seen
 lines a few ms apart, now and then a stop of 1–3 min) are laid out with
 :func:`flowtrack.kalman.pad_tracks`, filtered and smoothed in one batch per model; the one-hop
 tracker's inner step (predict + update of every live track, arrival times of every track ×
-candidate pair) is timed on its own; and the same filter called one track at a time on a
-sample gives the per-track loop it replaces.
+candidate pair) is timed on its own; the same filter called one track at a time on a
+sample gives the per-track loop it replaces; and a CV filter of 100 steps over batches of
+10–5,000 tracks splits a step's time into a fixed part and a part per track (the ratio is
+``flowtrack.tracks.FILTER_STEP_COST``'s).
 Prints a table and writes ``benchmarks/results/kalman_throughput.json``. It measures and
 asserts nothing.
 """
@@ -22,7 +24,7 @@ import time
 import tracemalloc
 
 import numpy as np
-from _results import RESULTS_DIR, machine, write_json
+from _results import RESULTS_DIR, command, machine, write_json
 
 from flowtrack.kalman import (
     MOTION_MODELS,
@@ -116,6 +118,31 @@ def run_model(model: str, padded, n_loop: int) -> dict:
     }
 
 
+STEP_BATCHES = (10, 100, 1000, 5000)
+"""Tracks per batch in the step-cost fit."""
+
+
+def step_cost(n_steps: int = 100, repeat: int = 3) -> dict:
+    """Least-squares fit of a CV filter step's time, ``fixed + per_track × tracks`` (µs)."""
+    rng = np.random.default_rng(0)
+    seconds = []
+    for n in STEP_BATCHES:
+        t = np.cumsum(rng.random((n, n_steps)), axis=1)
+        x0, P0 = np.zeros((n, 2)), np.tile(np.eye(2), (n, 1, 1))
+        best = min(
+            _timed(filter_batch, t, 10.0 * t, x0, P0, Q["cv"], 0.25)[1] for _ in range(repeat)
+        )
+        seconds.append(best / n_steps)
+    per_track, fixed = np.polyfit(STEP_BATCHES, 1e6 * np.asarray(seconds), 1)
+    return {
+        "batches": list(STEP_BATCHES),
+        "step_us": [1e6 * s for s in seconds],
+        "fixed_us": float(fixed),
+        "per_track_us": float(per_track),
+        "ratio": float(fixed / per_track),
+    }
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--detections", type=int, default=1_000_000)
@@ -165,13 +192,21 @@ def main(argv=None) -> int:
         f"step: predict+update of {rows[0]['step_tracks']:,} tracks; arrival: "
         f"{rows[0]['arrival_pairs']:,} track x candidate pairs"
     )
+    steps = step_cost()
+    print(
+        f"CV filter step: {steps['fixed_us']:.0f} us fixed + {steps['per_track_us']:.2f} us per "
+        f"track (ratio {steps['ratio']:.0f}); per batch of {steps['batches']}: "
+        + ", ".join(f"{v:.0f}" for v in steps["step_us"])
+        + " us"
+    )
     payload = {
         "benchmark": "batched Kalman filter throughput",
-        "command": "PYTHONPATH=src nice python benchmarks/kalman_throughput.py",
+        "command": command("kalman_throughput.py", argv),
         "machine": machine(),
         "detections": int(track.size),
         "pad_tracks_s": t_pad,
         "models": rows,
+        "step_cost": steps,
     }
     write_json(args.out, payload)
     print(f"wrote {args.out}")

@@ -98,8 +98,10 @@ def track_states(
 
 
 FILTER_STEP_COST = 100.0
-"""Cost of one filter step over a batch of tracks, in units of one track's step (measured:
-about 75 µs per step against 0.8 µs per track and step, NumPy on this 2-core machine)."""
+"""Fixed cost of one filter step over a batch of tracks, in units of one track's share of a
+step. ``benchmarks/kalman_throughput.py`` measures the ratio (``step_cost``: 61 µs fixed
+against 0.42 µs per track on the 2-core machine, 143); 100 was set before the update got
+cheaper. The grouping changes only the speed, never the states."""
 
 
 def _length_buckets(length: np.ndarray) -> np.ndarray:
