@@ -112,9 +112,67 @@ def test_link_loglik_total_is_the_sum_of_terms():
         predicted_log_strength=np.full(n, 5.0),
         same_line=np.array([True, False, False]),
     )
-    terms = frame[["time", "lane", "occupancy", "strength", "detect"]].sum(axis=1)
+    terms = frame[["time", "lane", "occupancy", "strength", "detect", "merged"]].sum(axis=1)
     np.testing.assert_allclose(frame["total"], terms - MODEL.log_false_density)
     assert frame["total"].iloc[0] > frame["total"].iloc[1]
+    # No speed given: no link is read as a merged event.
+    assert np.isneginf(frame["fused"]).all()
+    np.testing.assert_allclose(frame["merged"], np.log1p(-MODEL.p_merged))
+
+
+def _merged_link(model, occupancy_s, dt_s, speed_mps=25.0):
+    """A 15 m hop at 25 m/s (0.6 s) from a vehicle of occupancy 0.3 s to a target."""
+    n = np.size(dt_s)
+    return costs.link_loglik(
+        model,
+        dt_s=np.asarray(dt_s, dtype=float),
+        mean_s=np.full(n, 0.6),
+        var_s2=np.full(n, 0.002),
+        source_lane_prob=np.tile([1.0, 0.0], (n, 1)),
+        line=np.zeros(n, dtype=int),
+        side=np.ones(n, dtype=int),
+        dx_m=np.full(n, 15.0),
+        n_missed=np.zeros(n),
+        occupancy_s=np.asarray(occupancy_s, dtype=float),
+        predicted_log_occupancy=np.full(n, np.log(0.3)),
+        log_strength=np.full(n, 8.0),
+        predicted_log_strength=np.full(n, 8.0),
+        same_line=np.ones(n, dtype=bool),
+        speed_mps=np.full(n, speed_mps),
+    )
+
+
+def test_a_merged_target_is_read_by_its_end():
+    # Began 0.4 s early by another vehicle's field, ended where this vehicle's event ends.
+    merged = _merged_link(MODEL, [0.7, 0.7], [0.2, 0.6])
+    direct = _merged_link(costs.LinkModel(p_merged=0.0), [0.7, 0.7], [0.2, 0.6])
+    assert merged["total"].iloc[0] > direct["total"].iloc[0] + 5.0
+    # Read by its end, a long report at the right start time has its end too late.
+    assert merged["total"].iloc[1] == pytest.approx(direct["total"].iloc[1], abs=0.05)
+    # The end reading costs log p_merged: less than a plain detection at the right time.
+    plain = _merged_link(MODEL, [0.3], [0.6])
+    assert plain["total"].iloc[0] > merged["total"].iloc[0] - np.log(MODEL.p_merged) - 3.0
+    assert plain["total"].iloc[0] > merged["total"].iloc[0]
+    slow = _merged_link(MODEL, [0.7], [0.2], speed_mps=5.0)
+    assert slow["merged"].iloc[0] == pytest.approx(np.log1p(-MODEL.p_merged))
+
+
+def test_a_fused_reading_counts_where_a_satellite_explains_the_start():
+    link = _merged_link(MODEL, [0.7], [0.2])
+    score = (link["total"] + MODEL.log_false_density).to_numpy()
+    fused = link["fused"].to_numpy()
+    # Nothing else explains the target: the null is false events alone, nothing to fuse.
+    alone = costs.with_fused(MODEL, score, fused, np.array([MODEL.log_false_density]))
+    np.testing.assert_allclose(alone, link["total"])
+    # A far-line reading of a heavy vehicle explains it 1e5 times better than a false event:
+    # the direct and merged readings pay for that, the fused one does not.
+    null = np.array([MODEL.log_false_density + np.log1p(1e5)])
+    satellite = costs.satellite_log_density(MODEL, null)
+    assert satellite[0] == pytest.approx(MODEL.log_false_density + np.log(1e5))
+    mixed = costs.with_fused(MODEL, score, fused, null)
+    assert mixed[0] > score[0] - null[0] + 5.0
+    assert mixed[0] == pytest.approx(np.logaddexp(score, fused + satellite)[0] - null[0])
+    assert np.isneginf(costs.satellite_log_density(MODEL, np.array([MODEL.log_false_density])))
 
 
 def test_fit_without_tracks_returns_base():

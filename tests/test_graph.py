@@ -101,8 +101,9 @@ def _unpruned_graph(detections, layout, model, max_skip):
         src.append(i[ii]), tgt.append(j[jj]), miss.append(np.full(ii.size, m))
         kind.append(np.full(ii.size, k))
     src, tgt, miss, kind = (np.concatenate(v) for v in (src, tgt, miss, kind))
-    scores = graph.link_scores(model, f, prior, src, tgt, miss, log_null)
-    links = (src, tgt, miss, kind, -scores["total"].to_numpy(), scores["target_lane"].to_numpy())
+    scores = graph.link_scores(model, f, prior, src, tgt, miss, np.zeros(len(f)))
+    total = costs.with_fused(model, scores["total"], scores["fused"], log_null[tgt])
+    links = (src, tgt, miss, kind, -total, scores["target_lane"].to_numpy())
     return graph._assemble(len(f), links, ends, window, max_skip)
 
 
@@ -210,3 +211,51 @@ def test_searchsorted_many_equals_numpy_in_any_query_order():
     first, last = searchsorted_many(keys, low, high)
     np.testing.assert_array_equal(first, np.searchsorted(keys, low, side="left"))
     np.testing.assert_array_equal(last, np.searchsorted(keys, high, side="right"))
+
+
+def _merged_pair(occupancy_b: float, t_on_b: float, model: LinkModel):
+    """Two detections 15 m apart on one line of a one-lane road: a car at 25 m/s with an
+    occupancy of 0.3 s, then a report at the second sensor (time and occupancy given)."""
+    sensors = pd.DataFrame(
+        {
+            "sensor_id": ["a0", "a1", "b0", "b1"],
+            "x_m": [0.0, 15.0, 0.0, 15.0],
+            "y_m": 0.0,
+            "line": [0, 0, 1, 1],
+        }
+    )
+    layout = Layout.from_frame(sensors)
+    detections = pd.DataFrame(
+        {
+            "det_id": ["d0", "d1"],
+            "sensor_id": ["a0", "a1"],
+            "t_on": [10.0, t_on_b],
+            "t_off": [10.3, t_on_b + occupancy_b],
+            "strength_nT": 3000.0,
+            "side": [1, 1],
+        }
+    )
+    f = detection_features(detections, layout, model.effective_length_m)
+    prior = graph.DetectionPrior(f, layout, model, speed_mps=np.full(2, 25.0))
+    return build_graph(detections, layout, model, predictor=prior, window=(0.0, 100.0))
+
+
+def test_a_merged_report_is_linked_by_its_end():
+    """A report that another vehicle's field began 0.4 s early is linked at about the price
+    its end deserves, far below what its start alone would say."""
+    cost = {}
+    for name, model in {
+        "merged": LinkModel(),
+        "off": LinkModel(p_merged=0.0),
+        # Below the steady speed the end is not read: a slow vehicle's occupancy wanders.
+        "slow": LinkModel(merged_min_speed_mps=30.0),
+    }.items():
+        g = _merged_pair(0.7, 10.6 - 0.4, model)
+        links, src, tgt = _link_ends(g)
+        assert list(src) == [0] and list(tgt) == [1]
+        cost[name] = g.cost[links][0]
+    assert cost["merged"] < cost["off"] - 5.0
+    assert cost["slow"] == pytest.approx(cost["off"], abs=0.05)
+    # The end reading is worth less than an ordinary detection at the right time.
+    plain = _merged_pair(0.3, 10.6, LinkModel())
+    assert plain.cost[plain.links()][0] < cost["merged"]

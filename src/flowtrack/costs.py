@@ -29,6 +29,16 @@ detection, in natural-log units:
   matches, negative when it clashes, but never below ``log p_signature_outlier``: the same
   vehicle's signature is an outlier that often (a lane change moving it over a sensor, a
   merged event).
+- A merged target: with probability ``p_merged`` the target's event began with an earlier
+  vehicle's overlapping field, so this vehicle arrived when the event's own occupancy
+  predicted for it ends before the report's exit, ``t_off − exp(predicted log occupancy)``;
+  the time term is then taken at that arrival and the occupancy carries no evidence
+  (:func:`merged_shift`). The two readings are mixed, ``ℓ_time + ℓ_occupancy`` being the
+  first. Where the event's start is explained by a satellite reading of another vehicle (a
+  heavy vehicle of the next lane on the same side of the line, whose field a sensor cannot
+  separate from this one's), the event is both: the link's ``fused`` reading takes the
+  satellite's density instead of ``p_merged`` (:func:`satellite_log_density`), and the
+  graph mixes it in once the null densities are known.
 - :math:`\ell_\text{detect} = \log(1 - p_l) + k \log p_l` for a target reached after
   missing :math:`k` sensors, :math:`p_l` the paper's miss probability.
 - :math:`\lambda_f`: false events per sensor per second, the time density of the alternative.
@@ -148,6 +158,16 @@ class LinkModel:
         Share of detections whose occupancy or strength departs from the vehicle's usual
         one far more than the spreads above say. Default 0.03 (a GUESS: lane changes,
         merged and split events).
+    p_merged : float
+        Probability that a vehicle's detection is fused with an earlier vehicle's event at
+        the same sensor (two fields overlapping in time: a heavy vehicle of the next lane,
+        a close follower), so that the report starts at the other vehicle's entry and ends
+        at this one's exit. Default 0.01 (sensing.md: 98 % of vehicles passing a line
+        sensor at once are separated; about 1 % of the simulator's detections are merged).
+    merged_min_speed_mps : float
+        Slowest vehicle, m/s, whose links are read as merged events: below it a vehicle's
+        occupancy (length over speed) changes too much from one sensor to the next to tell
+        its own from a merged one. Default 15 (a GUESS; the clock estimate's steady speed).
     v_min_mps, v_max_mps : float
         Feasible speeds, m/s (0.3–45): links implying other speeds are not considered.
     """
@@ -182,6 +202,8 @@ class LinkModel:
     sigma_log_travel_broad: float = 1.0
     brake_mps2: float = 3.0
     p_signature_outlier: float = 0.03
+    p_merged: float = 0.01
+    merged_min_speed_mps: float = 15.0
     v_min_mps: float = 0.3
     v_max_mps: float = 45.0
 
@@ -553,6 +575,47 @@ def detection_lane_prob(model: LinkModel, layout: Layout, line: np.ndarray, side
     return p / p.sum(axis=1, keepdims=True)
 
 
+def merged_shift(
+    occupancy_s: np.ndarray, predicted_log_occupancy: np.ndarray, predicted_var=0.0
+) -> np.ndarray:
+    """How much later than a target's ``t_on`` (s) the vehicle arrived if the report is a
+    merged event that it ended: the target's occupancy minus the vehicle's predicted one;
+    NaN where that is not positive or nothing is predicted (infinite ``predicted_var``)."""
+    occ = np.asarray(occupancy_s, dtype=float)
+    with np.errstate(invalid="ignore", over="ignore"):
+        shift = occ - np.exp(np.asarray(predicted_log_occupancy, dtype=float))
+    known = np.isfinite(predicted_var) & (shift > 0)
+    return np.where(known, shift, np.nan)
+
+
+def merged_occupancy_log_density(model: LinkModel, predicted_log_occupancy) -> np.ndarray:
+    """log density (1/s) of a merged event's occupancy, taken at its most likely value: the
+    peak of the any-vehicle log-normal around the vehicle's predicted occupancy. The fused
+    reading of :func:`link_loglik` divides by it, so its weight is never overstated."""
+    log_occ = np.asarray(predicted_log_occupancy, dtype=float)
+    return -log_occ - 0.5 * (np.log(model.sigma_log_occupancy_any**2) + _LOG_2PI)
+
+
+def satellite_log_density(model: LinkModel, log_null_density: np.ndarray) -> np.ndarray:
+    """The part of :func:`null_log_density` (1/s, log) that satellite readings of other
+    vehicles' detections make up, −inf where there are none."""
+    excess = np.asarray(log_null_density, dtype=float) - model.log_false_density
+    with np.errstate(divide="ignore"):
+        return model.log_false_density + np.log(np.expm1(np.maximum(excess, 0.0)))
+
+
+def with_fused(
+    model: LinkModel, score: np.ndarray, fused: np.ndarray, log_null_density: np.ndarray
+) -> np.ndarray:
+    """Links' log-likelihood ratios against their targets' null densities (nats), their
+    fused readings mixed in: ``score`` and ``fused`` are :func:`link_loglik`'s ``total``
+    (with a null density of 0) and ``fused`` columns, ``log_null_density`` each link's
+    target's :func:`null_log_density` (1/s, log)."""
+    null = np.asarray(log_null_density, dtype=float)
+    mixed = np.logaddexp(score, np.asarray(fused) + satellite_log_density(model, null))
+    return mixed - null
+
+
 def detect_loglik(model: LinkModel, n_missed: np.ndarray) -> np.ndarray:
     """log[(1 − p_l) · p_l^k]: the target detected after ``k`` missed sensors."""
     return np.log1p(-model.p_miss) + np.asarray(n_missed, dtype=float) * np.log(model.p_miss)
@@ -584,21 +647,47 @@ def link_loglik(
     """Full link score, term by term, for ``n`` candidate links (all arguments length ``n``).
 
     Returns a frame with columns ``time``, ``lane``, ``occupancy``, ``strength``, ``detect``,
-    ``total`` (log-likelihood ratios, nats) and ``target_lane`` (int). ``total`` includes
+    ``merged``, ``total`` (log-likelihood ratios, nats) and ``target_lane`` (int).
+    ``merged`` is what reading the target as a merged event adds to ``time + occupancy``
+    (see the module docstring; ``log(1 − p_merged)`` where it cannot be one). ``fused`` is
+    the log density of the link read as this vehicle's end of an event that a satellite
+    reading of another vehicle began, per unit density of that reading (the null density's
+    satellite part, :func:`satellite_log_density`, completes it; −inf where the target
+    cannot be a merged event). ``total`` includes
     ``−log`` of the target's density under the alternative: ``log_null_density`` where
     given (see :func:`null_log_density`), else ``log λ_f``; the trackers use
     ``cost = −total``. ``n_timing`` is passed to :func:`time_loglik` (2 for a detection
     source, 1 for a Kalman-state source); ``source_log_strength`` (the source vehicle's log
     strength on its own lines, log nT) to :func:`lane_loglik`; ``speed_mps`` (the vehicle's
-    speed) to :func:`occupancy_loglik`.
+    speed) to :func:`occupancy_loglik`; without it, or below ``merged_min_speed_mps``, the
+    target is not read as a merged event.
     """
     time = time_loglik(model, dt_s, mean_s, var_s2, n_timing, dx_m)
     lane, target_lane = lane_loglik(model, source_lane_prob, line, side, dx_m, source_log_strength)
     occ = occupancy_loglik(model, occupancy_s, predicted_log_occupancy, occupancy_var, speed_mps)
     strength = strength_loglik(model, log_strength, predicted_log_strength, same_line, strength_var)
     detect = detect_loglik(model, n_missed)
+    merged = np.full(np.shape(time), np.log1p(-model.p_merged))
+    fused = np.full(np.shape(time), -np.inf)
+    shift = merged_shift(occupancy_s, predicted_log_occupancy, occupancy_var)
+    steady = (
+        np.zeros(np.shape(time), dtype=bool)
+        if speed_mps is None
+        else np.asarray(speed_mps, dtype=float) >= model.merged_min_speed_mps
+    )
+    at = np.isfinite(shift) & steady & (model.p_merged > 0)
+    if at.any():
+        dt, mean, var, dx, log_occ = np.broadcast_arrays(
+            dt_s, mean_s, var_s2, dx_m, predicted_log_occupancy
+        )
+        late = time_loglik(model, dt[at] + shift[at], mean[at], var[at], n_timing, dx[at])
+        first = time[at] + occ[at]
+        merged[at] = np.logaddexp(merged[at] + first, np.log(model.p_merged) + late) - first
+        fused[at] = late - merged_occupancy_log_density(model, log_occ[at])
     null = model.log_false_density if log_null_density is None else log_null_density
-    total = time + lane + occ + strength + detect - null
+    common = lane + strength + detect
+    total = time + occ + merged + common - null
+    fused = fused + common
     return pd.DataFrame(
         {
             "time": time,
@@ -606,6 +695,8 @@ def link_loglik(
             "occupancy": occ,
             "strength": strength,
             "detect": detect,
+            "merged": merged,
+            "fused": fused,
             "total": total,
             "target_lane": target_lane,
         }

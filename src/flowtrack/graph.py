@@ -139,7 +139,8 @@ class LinkPredictor(Protocol):
         passed through when the prediction is the source's own reading).
 
         May use the target's detection (not its signature) but not its time: the candidate
-        search has already used the travel prediction.
+        search has already used the travel prediction. The occupancy prediction may not
+        depend on the target either: the search for merged targets uses it.
         """
 
 
@@ -519,20 +520,28 @@ def _candidate_links(
 
     Each source detection's targets at the pair's second sensor are those whose ``t_on`` lies
     in the hard travel-time bounds and where the time term can still beat the exact pruning
-    bound; found by one :func:`numpy.searchsorted` on times keyed by sensor. The travel
-    prediction (s, s²) is the source's over the pair's distance, made once per source and
-    sensor pair.
+    bound; found by one :func:`numpy.searchsorted` on times keyed by sensor. A target that
+    may be a merged event the vehicle ended (:func:`costs.merged_shift`) is found the same
+    way by its ``t_off`` less the vehicle's predicted occupancy, in the window where the
+    merged reading can beat the bound; the two searches are kept disjoint by ``t_on``. The
+    travel prediction (s, s²) is the source's over the pair's distance, made once per source
+    and sensor pair.
     """
     sensor = features["sensor"].to_numpy().astype(np.int64)
     t_on = features["t_on"].to_numpy(dtype=float)
+    t_off = features["t_off"].to_numpy(dtype=float)
     order = np.lexsort((np.arange(t_on.size), t_on, sensor))
+    by_off = np.lexsort((np.arange(t_on.size), t_off, sensor))
     t0 = float(t_on.min())
     x_s = layout.x_m
     dx_all = x_s[pairs["b"].to_numpy()] - x_s[pairs["a"].to_numpy()]
     lo_hard, hi_hard = costs.travel_time_bounds(model, dx_all)
     # A key that sorts by sensor then time and leaves room for every query window.
-    stride = float(t_on.max() - t0) + float(np.max(hi_hard, initial=0.0)) + 1.0
+    stride = float(t_off.max() - t0) + float(np.max(hi_hard, initial=0.0)) + 1.0
     key = sensor[order] * stride + (t_on[order] - t0)
+    key_off = sensor[by_off] * stride + (t_off[by_off] - t0)
+    key_on = sensor * stride + (t_on - t0)  # key's values by detection row
+    occupancy = features["occupancy_s"].to_numpy(dtype=float)
     block_start = np.searchsorted(sensor[order], np.arange(layout.n_sensors), side="left")
     block_end = np.searchsorted(sensor[order], np.arange(layout.n_sensors), side="right")
     n_at = block_end - block_start
@@ -567,10 +576,58 @@ def _candidate_links(
         first = np.searchsorted(key, base + lo, side="left")
         last = np.searchsorted(key, base + hi, side="right")
         count = np.where(open_, last - first, 0)
-        src = np.repeat(q_src, count)
+        q = np.repeat(np.arange(q_src.size), count)
         tgt = order[ragged_arange(first, count)]
-        pair = np.repeat(q_pair, count)
-        yield src, tgt, miss[pair], kind[pair], np.repeat(mean, count), np.repeat(var, count)
+        if model.p_merged > 0:
+            more, at, own = _merged_targets(
+                model,
+                predictor,
+                q_src,
+                mean,
+                var,
+                need,
+                (lo_hard[q_pair], hi_hard[q_pair]),
+                key_off,
+                base,
+            )
+            at = by_off[at]
+            # New ones only: t_on before the first search's window, occupancy above the own;
+            # and t_on inside the hard bounds, so that a track's times never run backwards.
+            before = key_on[at] < np.where(open_, base + lo, np.inf)[more]
+            after = key_on[at] >= (base + lo_hard[q_pair])[more]
+            fresh = (occupancy[at] > own) & before & after
+            q, tgt = np.concatenate([q, more[fresh]]), np.concatenate([tgt, at[fresh]])
+        pair = q_pair[q]
+        yield q_src[q], tgt, miss[pair], kind[pair], mean[q], var[q]
+
+
+def _merged_targets(model, predictor, q_src, mean, var, need, hard, key_off, base):
+    """The targets of queries ``q_src`` (travel ``mean``, ``var``, s and s²) that may be
+    merged events the vehicle ended (:func:`costs.merged_shift`; sources at
+    ``merged_min_speed_mps`` or faster): ``t_off`` less the source's predicted occupancy
+    within the window where a merged reading of :func:`costs.link_loglik` can still reach
+    ``need`` (nats) and the ``hard`` travel-time bounds. Returns the query of each, its
+    position in ``key_off`` (keys by sensor and ``t_off``, offset like ``base``) and the
+    predicted occupancy (s)."""
+    log_occ, occ_var = predictor.signature(q_src, q_src, np.ones(q_src.size, dtype=bool))[:2]
+    # The better of the two readings' weights: p_merged, or a satellite's density (at most
+    # the null's) over the occupancy's (costs.merged_occupancy_log_density).
+    weight = np.maximum(
+        np.log(model.p_merged),
+        model.log_false_density - costs.merged_occupancy_log_density(model, log_occ),
+    )
+    half = costs.time_window(model, var, need - weight)
+    steady = np.isfinite(occ_var) & (predictor.speed_mps[q_src] >= model.merged_min_speed_mps)
+    with np.errstate(invalid="ignore", over="ignore"):
+        own = np.where(steady, np.exp(log_occ), np.nan)
+        lo = np.maximum(mean - half, hard[0]) + own
+        hi = np.minimum(mean + half, hard[1]) + own
+        ok = np.isfinite(lo) & np.isfinite(hi) & (lo <= hi)
+    first = np.searchsorted(key_off, np.where(ok, base + lo, 0.0), side="left")
+    last = np.searchsorted(key_off, np.where(ok, base + hi, 0.0), side="right")
+    count = np.where(ok, last - first, 0)
+    query = np.repeat(np.arange(q_src.size), count)
+    return query, ragged_arange(first, count), own[query]
 
 
 def detection_null_density(
@@ -599,8 +656,9 @@ class ScoredLinks:
     (:func:`build_graph_links` ``reuse``).
 
     ``score`` is the link's log-likelihood ratio before the target's null density is taken
-    off (nats; :func:`costs.link_loglik` ``total`` with a null density of 0); the others are
-    as in :class:`FlowGraph`.
+    off (nats; :func:`costs.link_loglik` ``total`` with a null density of 0), ``fused`` its
+    fused reading (:func:`costs.link_loglik`, before the target's satellite density); the
+    others are as in :class:`FlowGraph`.
     """
 
     source: np.ndarray
@@ -609,13 +667,28 @@ class ScoredLinks:
     kind: np.ndarray
     score: np.ndarray
     target_lane: np.ndarray
+    fused: np.ndarray
+
+    def total(self, model: LinkModel, log_null: np.ndarray) -> np.ndarray:
+        """Each link's log-likelihood ratio against its target's ``log_null`` density
+        (nats): the score and the fused reading (:func:`costs.link_loglik`) mixed, the null
+        taken off."""
+        return costs.with_fused(model, self.score, self.fused, log_null[self.target])
 
     def __getitem__(self, rows) -> ScoredLinks:
         """The links at ``rows`` (a mask or indices)."""
         return ScoredLinks(*(a[rows] for a in self._arrays()))
 
     def _arrays(self):
-        return (self.source, self.target, self.n_missed, self.kind, self.score, self.target_lane)
+        return (
+            self.source,
+            self.target,
+            self.n_missed,
+            self.kind,
+            self.score,
+            self.target_lane,
+            self.fused,
+        )
 
     @staticmethod
     def concat(parts: list[ScoredLinks]) -> ScoredLinks:
@@ -629,6 +702,7 @@ class ScoredLinks:
                 empty.astype(np.int8),
                 np.zeros(0),
                 empty.astype(np.int8),
+                np.zeros(0),
             )
         return ScoredLinks(
             *(np.concatenate(c) for c in zip(*(p._arrays() for p in parts), strict=True))
@@ -766,11 +840,12 @@ def build_graph_links(
                     kind.astype(np.int8),
                     scores["total"].to_numpy(),
                     scores["target_lane"].to_numpy().astype(np.int8),
+                    scores["fused"].to_numpy(),
                 )
             )
     scored = ScoredLinks.concat(parts)
     src, tgt = scored.source, scored.target
-    total = scored.score - log_null[tgt]
+    total = scored.total(model, log_null)
     # Exact pruning: a link no better than an exit and an entry is never optimal.
     good = np.isfinite(total) & (total > exit_[src] + entry[tgt]) & ~is_carried[tgt]
     kept = scored[good]

@@ -98,7 +98,7 @@ import numpy as np
 import pandas as pd
 import scipy.sparse as sp
 
-from flowtrack import kalman, satellites
+from flowtrack import costs, kalman, satellites
 from flowtrack._arrays import ragged_arange
 from flowtrack.costs import LinkModel
 from flowtrack.flow import FlowTracker, absorb_satellites
@@ -423,15 +423,16 @@ def commodity_links(
     for part in range(0, link.size, _CHUNK):
         sel = slice(part, part + _CHUNK)
         src, tgt = pairs["det"].to_numpy()[pa[sel]], candidates["b"].to_numpy()[link[sel]]
-        total = link_scores(
+        scores = link_scores(
             model,
             rows,
             predictor,
             n + pa[sel],
             tgt,
             candidates["n_missed"].to_numpy()[link[sel]],
-            log_null,
-        )["total"].to_numpy()
+            np.zeros(log_null.size),
+        )
+        total = costs.with_fused(model, scores["total"], scores["fused"], log_null[tgt])
         # The better of the commodity's own prediction and the bare-detection one: breaking
         # a vehicle into a new one must never pay just to be priced generically.
         query = src.astype(np.int64) * n + tgt
