@@ -120,7 +120,7 @@ def test_link_loglik_total_is_the_sum_of_terms():
     np.testing.assert_allclose(frame["merged"], np.log1p(-MODEL.p_merged))
 
 
-def _merged_link(model, occupancy_s, dt_s, speed_mps=25.0):
+def _merged_link(model, occupancy_s, dt_s, speed_mps=25.0, **split):
     """A 15 m hop at 25 m/s (0.6 s) from a vehicle of occupancy 0.3 s to a target."""
     n = np.size(dt_s)
     return costs.link_loglik(
@@ -139,6 +139,7 @@ def _merged_link(model, occupancy_s, dt_s, speed_mps=25.0):
         predicted_log_strength=np.full(n, 8.0),
         same_line=np.ones(n, dtype=bool),
         speed_mps=np.full(n, speed_mps),
+        **split,
     )
 
 
@@ -311,3 +312,16 @@ def test_fit_on_simulated_truth_recovers_the_simulators_rates():
     assert fitted.lane_changes_per_km == pytest.approx(changes / km, rel=0.4)
     # Far-lane sightings: cars hardly ever, stronger vehicles far more often.
     assert fitted.p_far_line < 0.02 and fitted.far_line_strength_slope > 1.0
+
+
+def test_a_split_first_part_is_scored_by_the_whole_event():
+    def occupancy(**split):
+        return _merged_link(MODEL, [0.2], [0.6], **split)["occupancy"].iloc[0]
+
+    # The vehicle's occupancy is 0.3 s; a first part of 0.2 s whose event runs 0.3 s.
+    own = occupancy()
+    whole = occupancy(split_occupancy_s=np.array([0.3]), split_log_weight=np.log([0.5]))
+    assert whole > own + 1.0
+    # A whole event that fits no better costs the own reading at most half its weight.
+    wrong = occupancy(split_occupancy_s=np.array([1.5]), split_log_weight=np.log([0.5]))
+    assert own - np.log(2.0) - 1e-9 <= wrong < own

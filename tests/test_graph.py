@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 from conftest import make_scene
 
-from flowtrack import costs, graph
+from flowtrack import costs, graph, satellites
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features
 from flowtrack.graph import EdgeKind, build_graph, sensor_pairs, track_labels
@@ -259,3 +259,26 @@ def test_a_merged_report_is_linked_by_its_end():
     # The end reading is worth less than an ordinary detection at the right time.
     plain = _merged_pair(0.3, 10.6, LinkModel())
     assert plain.cost[plain.links()][0] < cost["merged"]
+
+
+def test_split_occupancy_joins_same_side_parts_at_half_weight():
+    sensors = pd.DataFrame(
+        {"sensor_id": ["a0", "b0"], "x_m": [0.0, 0.0], "y_m": [0.0, 3.5], "line": [0, 1]}
+    )
+    layout = Layout.from_frame(sensors)
+    detections = pd.DataFrame(
+        {
+            "det_id": ["d0", "d1", "d2", "d3"],
+            "sensor_id": ["a0", "a0", "b0", "b0"],
+            "t_on": [10.0, 10.25, 10.0, 10.25],
+            "t_off": [10.2, 10.6, 10.2, 10.6],
+            "strength_nT": 3000.0,
+            "side": [1, 1, 1, -1],
+        }
+    )
+    f = detection_features(detections, layout)
+    joined, log_weight = satellites.split_occupancy(LinkModel(), f)
+    assert joined[0] == pytest.approx(0.6)
+    assert np.log(0.25) < log_weight[0] <= np.log(0.5)
+    # The parts at b0 report opposite sides: as likely two vehicles in the two lanes.
+    assert np.isnan(joined[1:]).all() and np.isneginf(log_weight[1:]).all()

@@ -643,6 +643,8 @@ def link_loglik(
     log_null_density=None,
     n_timing=2,
     source_log_strength=None,
+    split_occupancy_s=None,
+    split_log_weight=None,
 ) -> pd.DataFrame:
     """Full link score, term by term, for ``n`` candidate links (all arguments length ``n``).
 
@@ -660,11 +662,26 @@ def link_loglik(
     source, 1 for a Kalman-state source); ``source_log_strength`` (the source vehicle's log
     strength on its own lines, log nT) to :func:`lane_loglik`; ``speed_mps`` (the vehicle's
     speed) to :func:`occupancy_loglik`; without it, or below ``merged_min_speed_mps``, the
-    target is not read as a merged event.
+    target is not read as a merged event. ``split_occupancy_s`` and ``split_log_weight``
+    (the target's occupancy as a split event's first part and the log probability of that
+    reading, :func:`flowtrack.satellites.split_occupancy`) mix that reading into the
+    occupancy term where finite.
     """
     time = time_loglik(model, dt_s, mean_s, var_s2, n_timing, dx_m)
     lane, target_lane = lane_loglik(model, source_lane_prob, line, side, dx_m, source_log_strength)
     occ = occupancy_loglik(model, occupancy_s, predicted_log_occupancy, occupancy_var, speed_mps)
+    if split_occupancy_s is not None:
+        split = np.isfinite(split_occupancy_s) & np.isfinite(split_log_weight)
+        if split.any():
+            args = list(np.broadcast_arrays(predicted_log_occupancy, occupancy_var))
+            if speed_mps is not None:
+                args.append(np.broadcast_to(speed_mps, np.shape(split)))
+            joined = occupancy_loglik(
+                model, np.asarray(split_occupancy_s)[split], *(a[split] for a in args)
+            )
+            weight = np.asarray(split_log_weight)[split]
+            occ = occ.copy()
+            occ[split] = np.logaddexp(np.log(-np.expm1(weight)) + occ[split], weight + joined)
     strength = strength_loglik(model, log_strength, predicted_log_strength, same_line, strength_var)
     detect = detect_loglik(model, n_missed)
     merged = np.full(np.shape(time), np.log1p(-model.p_merged))

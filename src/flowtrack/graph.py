@@ -199,6 +199,7 @@ def link_scores(
     n_missed: np.ndarray,
     log_null_density: np.ndarray | None = None,
     travel: tuple[np.ndarray, np.ndarray] | None = None,
+    split: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> pd.DataFrame:
     """Score of each candidate link ``source[e] → target[e]`` (nats, :func:`costs.link_loglik`).
 
@@ -214,6 +215,10 @@ def link_scores(
         (:func:`detection_null_density`); ``log λ_f`` if omitted.
     travel : (array, array), optional
         ``predictor.travel(source, dx)`` of the links (s, s²) if computed already.
+    split : (array, array), optional
+        Each detection's :func:`flowtrack.satellites.split_occupancy` (s, log probability),
+        so that a target that begins a split event is scored by the whole event's occupancy
+        too; computed here if omitted.
 
     Returns
     -------
@@ -229,6 +234,7 @@ def link_scores(
     log_occ, occ_var, log_strength, strength_var, same_line = predictor.signature(
         source, target, same_line
     )
+    joined, log_weight = satellites.split_occupancy(model, features) if split is None else split
     return costs.link_loglik(
         model,
         dt_s=t_on[target] - t_on[source],
@@ -249,6 +255,8 @@ def link_scores(
         speed_mps=predictor.speed_mps[source],
         source_log_strength=features["log_strength"].to_numpy()[source],
         log_null_density=None if log_null_density is None else log_null_density[target],
+        split_occupancy_s=joined[target],
+        split_log_weight=log_weight[target],
     )
 
 
@@ -824,13 +832,14 @@ def build_graph_links(
         parts.append(old[same[old.source]])
         fresh = ~same
     no_null = np.zeros(n)
+    split = satellites.split_occupancy(model, features)
     for chunk in _candidate_links(
         model, features, layout, predictor, pairs, exit_, entry_floor, fresh
     ):
         for part in range(0, chunk[0].size, _CHUNK):
             src, tgt, miss, kind, mean, var = (c[part : part + _CHUNK] for c in chunk)
             scores = link_scores(
-                model, features, predictor, src, tgt, miss, no_null, travel=(mean, var)
+                model, features, predictor, src, tgt, miss, no_null, (mean, var), split
             )
             parts.append(
                 ScoredLinks(

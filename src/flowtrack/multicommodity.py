@@ -413,6 +413,10 @@ def commodity_links(
     inside = (pb < key.size) & (key[np.minimum(pb, key.size - 1)] == kb)
     link, pa, pb = link[inside], pa[inside], pb[inside]
     rows = predictor.rows(features)
+    # The pairs' rows copy detections: the split readings are the detections' own.
+    joined, log_weight = satellites.split_occupancy(model, features)
+    pad = len(rows) - n
+    split = (np.r_[joined, np.full(pad, np.nan)], np.r_[log_weight, np.full(pad, -np.inf)])
     entry, exit_ = -generic.cost[n : 2 * n], -generic.cost[2 * n : 3 * n]
     g_links = generic.links()
     g_key = generic.node_detection(generic.tail[g_links]).astype(np.int64) * n
@@ -431,6 +435,7 @@ def commodity_links(
             tgt,
             candidates["n_missed"].to_numpy()[link[sel]],
             np.zeros(log_null.size),
+            split=split,
         )
         total = costs.with_fused(model, scores["total"], scores["fused"], log_null[tgt])
         # The better of the commodity's own prediction and the bare-detection one: breaking

@@ -51,6 +51,30 @@ def split_candidates(model: LinkModel, features: pd.DataFrame) -> pd.DataFrame:
     return _positive(a, b, score)
 
 
+def split_occupancy(model: LinkModel, features: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """Each detection's occupancy (s) read as the first part of a split event, with the log
+    probability of that reading: from its ``t_on`` to the ``t_off`` of its best
+    :func:`split_candidates` second part on the same side, at half of ``σ(score)`` (the
+    part's split score against false as odds): the part may as well be the next vehicle's
+    own event, which no score here can tell, so the detection's own reading keeps at least
+    half. NaN and −inf where it has none. Parts on opposite sides are left out: they are as
+    often two vehicles passing an inner line one after the other in the two lanes."""
+    joined = np.full(len(features), np.nan)
+    log_weight = np.full(len(features), -np.inf)
+    c = split_candidates(model, features)
+    side = features["side"].to_numpy()
+    c = c[side[c["host"].to_numpy()] == side[c["satellite"].to_numpy()]]
+    if c.empty:
+        return joined, log_weight
+    best = c.sort_values(["host", "score"], ascending=[True, False]).drop_duplicates("host")
+    host, sat = best["host"].to_numpy(), best["satellite"].to_numpy()
+    joined[host] = (
+        features["t_off"].to_numpy(dtype=float)[sat] - features["t_on"].to_numpy(dtype=float)[host]
+    )
+    log_weight[host] = np.log(0.5) - np.logaddexp(0.0, -best["score"].to_numpy())
+    return joined, log_weight
+
+
 def far_candidates(
     model: LinkModel,
     features: pd.DataFrame,
