@@ -34,11 +34,17 @@ detection, in natural-log units:
   predicted for it ends before the report's exit, ``t_off − exp(predicted log occupancy)``;
   the time term is then taken at that arrival and the occupancy carries no evidence
   (:func:`merged_shift`). The two readings are mixed, ``ℓ_time + ℓ_occupancy`` being the
-  first. Where the event's start is explained by a satellite reading of another vehicle (a
-  heavy vehicle of the next lane on the same side of the line, whose field a sensor cannot
+  first (what the mixture adds to it is :func:`link_loglik`'s ``merged`` term). Only
+  vehicles at ``merged_min_speed_mps`` or faster are read so: in a queue a vehicle's
+  occupancy changes too much between sensors to tell its own event from a merged one.
+  Where the event's start is explained by a satellite reading of another vehicle (a heavy
+  vehicle of the next lane on the same side of the line, whose field a sensor cannot
   separate from this one's), the event is both: the link's ``fused`` reading takes the
   satellite's density instead of ``p_merged`` (:func:`satellite_log_density`), and the
-  graph mixes it in once the null densities are known.
+  graph mixes it in once the null densities are known (:func:`with_fused`).
+- A split target: where the target may be the first part of a split event
+  (:func:`flowtrack.satellites.split_occupancy`), the occupancy term mixes in the whole
+  event's occupancy, up to the second part's exit.
 - :math:`\ell_\text{detect} = \log(1 - p_l) + k \log p_l` for a target reached after
   missing :math:`k` sensors, :math:`p_l` the paper's miss probability.
 - :math:`\lambda_f`: false events per sensor per second, the time density of the alternative.
@@ -649,7 +655,7 @@ def link_loglik(
     """Full link score, term by term, for ``n`` candidate links (all arguments length ``n``).
 
     Returns a frame with columns ``time``, ``lane``, ``occupancy``, ``strength``, ``detect``,
-    ``merged``, ``total`` (log-likelihood ratios, nats) and ``target_lane`` (int).
+    ``merged``, ``fused``, ``total`` (log-likelihood ratios, nats) and ``target_lane`` (int).
     ``merged`` is what reading the target as a merged event adds to ``time + occupancy``
     (see the module docstring; ``log(1 − p_merged)`` where it cannot be one). ``fused`` is
     the log density of the link read as this vehicle's end of an event that a satellite

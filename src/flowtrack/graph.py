@@ -55,7 +55,11 @@ one at ``j`` (``ℓ_link ≤ ℓ_exit(i) + ℓ_entry(j)``) is never in an optima
 replacing it by the exit and the entry keeps the flow feasible and costs less. Before scoring,
 the candidate window of target times is cut to where the time term can still beat that bound
 given the largest possible lane, signature and detect terms, and candidates are found with
-:func:`numpy.searchsorted` on each sensor's sorted times — never a loop over pairs.
+:func:`numpy.searchsorted` on each sensor's sorted times — never a loop over pairs. A target
+that may be a merged report (another vehicle's field began it, :func:`costs.merged_shift`) is
+found the same way on the sensor's sorted end times, and its link mixes in the reading that
+the report's start is a satellite of another vehicle once the null densities are known
+(:meth:`ScoredLinks.total`).
 
 Predictions. Edge scores come from :func:`costs.link_loglik` with the prediction of a
 :class:`LinkPredictor`; the default :class:`DetectionPrior` predicts from the source detection

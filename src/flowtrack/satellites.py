@@ -13,6 +13,10 @@ likelihoods: each candidate satellite's score against the best host detection of
 track (:func:`flowtrack.costs.split_loglik`, :func:`flowtrack.costs.far_loglik`), and each
 track made only of candidate satellites against its own score in the solution. A track is
 dissolved into satellites when they explain its detections better than it does.
+
+A split event's first part is no satellite but its occupancy is only part of the vehicle's:
+:func:`split_occupancy` gives the links into it (:func:`flowtrack.costs.link_loglik`) the
+whole event's occupancy as a second reading.
 """
 
 from __future__ import annotations
