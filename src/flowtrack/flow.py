@@ -136,6 +136,7 @@ def solve_passes(
     nodes, around = context.nodes, context.features
     prior = DetectionPrior(around, layout, model, context.speed_mps)
     predictor, chain, labels, rows, candidates, reuse = prior, None, None, [], None, None
+    split = satellites.split_occupancy(model, features)
     for _ in range(max(int(n_passes), 1)):
         start = time.perf_counter()
         graph, links = build_graph_links(
@@ -149,6 +150,7 @@ def solve_passes(
             carried=carried,
             log_null=detection_null_density(model, around, layout, predictor, candidates)[nodes],
             reuse=reuse,
+            split=split,
         )
         built = time.perf_counter()
         solution = solve_flow(graph, solver)

@@ -216,7 +216,9 @@ def link_scores(
         Sensors missed between the two detections.
     log_null_density : array (n_detections,), optional
         Each detection's log density as false or another vehicle's satellite
-        (:func:`detection_null_density`); ``log λ_f`` if omitted.
+        (:func:`detection_null_density`); ``log λ_f`` if omitted. ``total`` then lacks the
+        ``fused`` reading, which needs the null's satellite part: pass zeros and mix with
+        :func:`costs.with_fused` for the complete ratio.
     travel : (array, array), optional
         ``predictor.travel(source, dx)`` of the links (s, s²) if computed already.
     split : (array, array), optional
@@ -796,6 +798,7 @@ def build_graph_links(
     carried: np.ndarray | None = None,
     log_null: np.ndarray | None = None,
     reuse: tuple[ScoredLinks, np.ndarray] | None = None,
+    split: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[FlowGraph, ScoredLinks]:
     """:func:`build_graph`, and the candidate links it scored.
 
@@ -803,6 +806,8 @@ def build_graph_links(
     sources whose predictions (travel, lane, signature, speed) are the same under this
     ``predictor``: their links are taken over instead of searched and scored again, which
     gives the same graph. The entries, exits, null densities and pruning are this build's.
+    ``split`` is :func:`flowtrack.satellites.split_occupancy` of ``features`` if computed
+    already (it depends on them alone, so the passes over one set of detections share it).
     """
     model = model or LinkModel()
     if not 0 <= int(max_skip) <= MAX_SKIP_LIMIT:
@@ -836,7 +841,7 @@ def build_graph_links(
         parts.append(old[same[old.source]])
         fresh = ~same
     no_null = np.zeros(n)
-    split = satellites.split_occupancy(model, features)
+    split = satellites.split_occupancy(model, features) if split is None else split
     for chunk in _candidate_links(
         model, features, layout, predictor, pairs, exit_, entry_floor, fresh
     ):
