@@ -3,8 +3,9 @@
 A :class:`TrackPredictor` implements :class:`flowtrack.graph.LinkPredictor` from a labelling
 of the detections into tracks (a first solution): a source detection that belongs to a track
 predicts from that track's *causal* state — a constant-velocity Kalman filter over the track's
-detections up to and including the source, its lane, its last field strength seen on every
-lane line, and its magnetic length. Sources in no track fall back to the bare-detection prior.
+detections up to and including the source, its lane distribution filtered over the same
+detections (:func:`lane_filter`), its last field strength seen on every lane line, and its
+magnetic length. Sources in no track fall back to the bare-detection prior.
 
 Re-costing the time-space graph with it and solving again is the iterative re-weighting of the
 global optimiser: a constant-velocity vehicle's consecutive links are not independent, and the
@@ -17,14 +18,16 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from flowtrack import kalman
+from flowtrack import costs, kalman
 from flowtrack.costs import LinkModel
 from flowtrack.graph import DetectionPrior
 from flowtrack.layout import Layout
-from flowtrack.tracks import SMOOTHING_Q, track_lanes, track_states
+from flowtrack.tracks import SMOOTHING_Q, track_states
 
 LANE_CONFIDENCE = 0.999
-"""Probability given to a track's own lane at a source; the rest is shared by the others."""
+"""Most probability a track's lane distribution at a source gives one lane (the filter of
+:func:`lane_filter` is surer after a few edge-line readings); the rest is shared by the
+others."""
 
 OCCUPANCY_MEMORY = 4
 """Detections of a track over which its occupancy is averaged."""
@@ -60,9 +63,10 @@ class TrackPredictor:
     -----
     The state at a source is *filtered*, not smoothed: it uses the track's detections up to
     the source only, so re-costing does not reward the current solution's own future links
-    over their alternatives. The Kalman prior of a track's first detection is its
-    occupancy-speed prior with a wide variance; the first few links of a track are therefore
-    scored about as loosely as the bare-detection prior scores them.
+    over their alternatives; the lane too (:func:`lane_filter`). The Kalman prior of a
+    track's first detection is its occupancy-speed prior with a wide variance; the first few
+    links of a track are therefore scored about as loosely as the bare-detection prior
+    scores them.
     """
 
     def __init__(
@@ -128,11 +132,10 @@ class TrackPredictor:
         for j in range(layout.n_lines):
             on_line = pd.Series(np.where(line == j, strength, np.nan))
             self._line_strength[order, j] = on_line.groupby(group).ffill().to_numpy()
-        lane = track_lanes(features, labels, layout.n_lanes)[rows]
-        other = (1.0 - LANE_CONFIDENCE) / max(layout.n_lanes - 1, 1)
-        prob = np.full((rows.size, layout.n_lanes), other if layout.n_lanes > 1 else 1.0)
-        prob[np.arange(rows.size), lane] = LANE_CONFIDENCE if layout.n_lanes > 1 else 1.0
-        self._lane_prob[rows] = prob
+        if layout.n_lanes > 1:
+            prob = lane_filter(model, features, labels, layout.n_lanes)[rows]
+            prob = np.maximum(prob, (1.0 - LANE_CONFIDENCE) / (layout.n_lanes - 1))
+            self._lane_prob[rows] = prob / prob.sum(axis=1, keepdims=True)
         self._line = features["line"].to_numpy()
 
     def travel(self, source, dx_m):
@@ -150,7 +153,8 @@ class TrackPredictor:
         return mean, var
 
     def lane_prob(self, source):
-        """The source's track lane (confidence :data:`LANE_CONFIDENCE`), (n, n_lanes)."""
+        """The source's track lane distribution (:func:`lane_filter`, no lane above
+        :data:`LANE_CONFIDENCE`), (n, n_lanes)."""
         return self._lane_prob[np.asarray(source)]
 
     def signature(self, source, target, same_line):
@@ -181,6 +185,59 @@ class TrackPredictor:
         log_str[idx[known]] = on_line[known]
         same[idx[known]] = True
         return log_occ, occ_var, log_str, str_var, same
+
+
+def lane_filter(
+    model: LinkModel, features: pd.DataFrame, labels: np.ndarray, n_lanes: int
+) -> np.ndarray:
+    """Lane distribution (n, n_lanes) of each detection's track at that detection, from the
+    track's detections up to it: a forward filter over the lanes (NaN rows: in no track).
+
+    Along each track in time order, the distribution moves over each hop with
+    :func:`flowtrack.costs.lane_transition` (its length, metres) and is weighed by the
+    detection's line and side reading (:func:`flowtrack.costs.side_probability`), as a
+    tracker that follows the vehicle would; a track's first detection starts it from its
+    reading alone.
+
+    Notes
+    -----
+    Causal, as the Kalman states are: a re-costed link out of a source does not see the
+    links after it. A majority of the track's readings around the source would, and then two
+    side-by-side vehicles whose tracks swapped tails keep the swap at no lane cost, the
+    lanes on either side of the swap outvoting the lane change it needs. Filtered, a genuine
+    lane change pays its prior once, and an inner-line reading (side errors
+    ``p_side_error``) moves the distribution less than an edge-line one.
+    """
+    n = len(features)
+    out = np.full((n, n_lanes), np.nan)
+    rows = np.flatnonzero(np.asarray(labels) >= 0)
+    if rows.size == 0:
+        return out
+    padded = kalman.pad_tracks(
+        np.asarray(labels)[rows],
+        features["t_on"].to_numpy()[rows],
+        features["x_m"].to_numpy()[rows],
+    )
+    lanes = np.arange(n_lanes)[None, :]
+    reading = costs.side_probability(
+        model,
+        lanes,
+        features["line"].to_numpy()[rows][:, None],
+        features["side"].to_numpy()[rows][:, None],
+    )
+    emit = np.ones((*padded.z.shape, n_lanes))
+    emit[padded.row, padded.col] = reading
+    # Padding repeats the last position: a hop of 0 m and a reading of 1 leave it be.
+    hop = np.nan_to_num(np.abs(np.diff(padded.z, axis=1)), nan=0.0)
+    filtered = np.empty_like(emit)
+    prob = emit[:, 0]
+    for k in range(padded.z.shape[1]):
+        if k:
+            prob = costs.lane_transition(model, prob, hop[:, k - 1]) * emit[:, k]
+        prob = prob / prob.sum(axis=1, keepdims=True)
+        filtered[:, k] = prob
+    out[rows] = filtered[padded.row, padded.col]
+    return out
 
 
 def _same_tracks(old: np.ndarray, new: np.ndarray) -> np.ndarray:
