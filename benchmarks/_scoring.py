@@ -20,12 +20,14 @@ VARIANTS = {
     "flow-1pass": ("flow", {"n_passes": 1}),
     "flow-2pass": ("flow", {"n_passes": 2}),
     "flow-one-offset": ("flow", {"clock_memory": None}),
+    "flow-no-exchanges": ("flow", {"exchanges": False}),
 }
 """Benchmark names for a registered method with other options: ``km-clocks`` is the paper's
 KM given the flow method's clock estimate, so that only the optimisation differs;
 ``flow-1pass`` and ``flow-2pass`` are the flow with fewer re-weighting passes, to show what
 each pass buys; ``flow-one-offset`` the flow with one clock offset per sensor (no moving
-offsets, :mod:`flowtrack.clocks`)."""
+offsets, :mod:`flowtrack.clocks`); ``flow-no-exchanges`` the flow without the tail exchanges
+after its last pass (:mod:`flowtrack.exchanges`)."""
 
 
 def known_methods(names: str) -> list[str]:

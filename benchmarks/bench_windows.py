@@ -9,8 +9,9 @@ of ``--jobs 2`` is counted: the peak of this process plus the worker's):
   20 s overlap), written as the contract's CSV result: read / features / windows (build and
   solve, summed over windows) / result tables / write, per-window statistics, peak memory,
   and, after the timing, IDF1 and track accuracy against the case's truth (detection level);
-  the defaults, one clock offset per sensor (``one-offset``) and one pass without clocks
-  (``one-pass``); and the KM baseline (``solve.tracker("km")``) end to end on the same case.
+  the defaults, one clock offset per sensor (``one-offset``), one pass without clocks
+  (``one-pass``) and the defaults without tail exchanges (``no-exchanges``); and the KM
+  baseline (``solve.tracker("km")``) end to end on the same case.
   ``--big`` adds a 4,600 s case of about 1.0 M detections.
 - ``scaling``: the first T seconds of the big case, T chosen for 1e3 … 1e6 detections;
   tracking time (features + windows) against detections, and its log-log slope.
@@ -111,6 +112,8 @@ VARIANTS = {
     "one-offset": {"clock_memory": None},
     # The windows and the min-cost flow alone: no re-weighting passes, no clock calibration.
     "one-pass": {"n_passes": 1, "calibrate_clocks": False},
+    # The defaults without the tail exchanges after the last pass (flowtrack.exchanges).
+    "no-exchanges": {"exchanges": False},
 }
 
 
@@ -267,7 +270,7 @@ def main(argv=None) -> int:
         for name in names:
             folder = ensure_case(args.data, name)
             settings = [("default", jobs) for jobs in args.jobs]
-            settings += [("one-offset", 1), ("one-pass", 1)]
+            settings += [("one-offset", 1), ("one-pass", 1), ("no-exchanges", 1)]
             for variant, jobs in settings:
                 for _ in range(args.repeat):
                     out = args.data / f"result-{name}-{variant}-{jobs}"

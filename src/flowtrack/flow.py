@@ -19,13 +19,14 @@ clock offset is estimated (:mod:`flowtrack.clocks`); the passes run on corrected
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
 
 from flowtrack import clocks, satellites
 from flowtrack.costs import LinkModel
+from flowtrack.exchanges import exchange_tails
 from flowtrack.features import detection_features
 from flowtrack.graph import (
     DetectionPrior,
@@ -114,6 +115,7 @@ def solve_passes(
     n_passes: int = 3,
     carried: np.ndarray | None = None,
     context: Context | None = None,
+    exchange: bool = True,
 ) -> Passes:
     """The iterative re-weighting over one set of detections, then the satellites.
 
@@ -128,6 +130,11 @@ def solve_passes(
         in their tracks (never attached elsewhere as satellites, never dissolved).
     context : Context, optional
         The detections around them; none if omitted.
+    exchange : bool
+        After the last pass, make the tail exchanges between tracks that their own
+        predictions prefer (:func:`flowtrack.exchanges.exchange_tails`); only where a pass
+        was re-costed from tracks (``n_passes > 1``). Their time counts in the last pass's
+        ``build_s``, their number in its ``exchanges``.
     """
     n = len(features)
     carried = np.zeros(0, dtype=np.int64) if carried is None else np.asarray(carried)
@@ -139,6 +146,7 @@ def solve_passes(
     split = satellites.split_occupancy(model, features)
     for _ in range(max(int(n_passes), 1)):
         start = time.perf_counter()
+        log_null = detection_null_density(model, around, layout, predictor, candidates)[nodes]
         graph, links = build_graph_links(
             features,  # read only to compute features, which are given
             layout,
@@ -148,7 +156,7 @@ def solve_passes(
             predictor=_Nodes(predictor, nodes),
             features=features,
             carried=carried,
-            log_null=detection_null_density(model, around, layout, predictor, candidates)[nodes],
+            log_null=log_null,
             reuse=reuse,
             split=split,
         )
@@ -164,15 +172,11 @@ def solve_passes(
                 "changed": changed,
                 "build_s": built - start,
                 "solve_s": solved - built,
+                "exchanges": 0,
             }
         )
         chain = new
-        identity = np.full(int(chain.max(initial=-1)) + 1, -1, dtype=np.int64)
-        identity[chain[carried]] = context.carried_labels
-        fresh = np.flatnonzero(identity < 0)
-        identity[fresh] = context.next_id + np.arange(fresh.size)
-        labels = context.labels.copy()
-        labels[nodes] = np.where(chain >= 0, identity[chain], -1)
+        identity, fresh, labels = _identities(chain, carried, context)
         previous = predictor if isinstance(predictor, TrackPredictor) else None
         predictor = TrackPredictor(
             around, layout, model, labels, speed_mps=prior.speed_mps, previous=previous
@@ -183,6 +187,27 @@ def solve_passes(
         candidates = satellites.candidates(model, around, layout, predictor)
         if changed == 0:
             break
+    if exchange and previous is not None:
+        start = time.perf_counter()
+        flow, made = exchange_tails(
+            graph, solution.flow, around, nodes, labels, layout, model, prior.speed_mps,
+            log_null, split,
+        )  # fmt: skip
+        if made:
+            solution = replace(
+                solution,
+                flow=flow,
+                objective=float(graph.cost @ flow),
+                objective_int=int(graph.cost_int @ flow),
+            )
+            chain = track_labels(graph, flow)
+            identity, fresh, labels = _identities(chain, carried, context)
+            predictor = TrackPredictor(
+                around, layout, model, labels, speed_mps=prior.speed_mps, previous=predictor
+            )
+            candidates = satellites.candidates(model, around, layout, predictor)
+        rows[-1]["exchanges"] = made
+        rows[-1]["build_s"] += time.perf_counter() - start
     scores = track_scores(graph, solution.flow, chain)
     scores.index = identity[scores.index.to_numpy()]
     absorbed, satellite = absorb_satellites(labels, candidates, scores, nodes[carried], nodes)
@@ -195,6 +220,19 @@ def solve_passes(
         int(fresh.size),
         pd.DataFrame(rows),
     )
+
+
+def _identities(chain, carried, context):
+    """Track identities of a pass's chains: a carried node's track keeps its label, new
+    tracks are numbered from ``context.next_id`` by first node. Returns the identity of
+    each chain number, the chain numbers that are new, and every context row's label."""
+    identity = np.full(int(chain.max(initial=-1)) + 1, -1, dtype=np.int64)
+    identity[chain[carried]] = context.carried_labels
+    fresh = np.flatnonzero(identity < 0)
+    identity[fresh] = context.next_id + np.arange(fresh.size)
+    labels = context.labels.copy()
+    labels[context.nodes] = np.where(chain >= 0, identity[chain], -1)
+    return identity, fresh, labels
 
 
 class _Nodes:
@@ -259,6 +297,10 @@ class FlowTracker:
         Vehicles at a sensor over which a clock offset that moves (NTP resets) is followed
         (:func:`flowtrack.clocks.estimate_offsets` ``memory``); None: one offset per
         sensor. Default :data:`flowtrack.clocks.MEMORY` (21).
+    exchanges : bool
+        After the last pass, exchange the tails of two tracks where the tracks' own
+        predictions prefer it (:mod:`flowtrack.exchanges`: side-by-side vehicles whose tracks
+        swapped). Default True; needs ``n_passes > 1``.
 
     Attributes
     ----------
@@ -305,6 +347,7 @@ class FlowTracker:
         n_passes: int = 3,
         calibrate_clocks: bool = True,
         clock_memory: int | None = clocks.MEMORY,
+        exchanges: bool = True,
     ):
         self.model = model
         self.solver = solver
@@ -313,6 +356,7 @@ class FlowTracker:
         self.n_passes = n_passes
         self.calibrate_clocks = calibrate_clocks
         self.clock_memory = clock_memory
+        self.exchanges = exchanges
 
     def fit(self, detections: pd.DataFrame, layout: Layout | pd.DataFrame) -> FlowTracker:
         """Track the detections.
@@ -338,14 +382,21 @@ class FlowTracker:
         self.detection_offsets_ = np.zeros(len(raw))
         stages = []
         if self.calibrate_clocks:
-            first = solve_passes(raw, layout, model, n_passes=1, **settings)
+            first = solve_passes(raw, layout, model, n_passes=1, exchange=False, **settings)
             stages.append(first.passes)
             self.detection_offsets_ = clocks.estimate_offsets(
                 raw, first.chain, layout.n_sensors, self.clock_memory
             )
         self.clock_offsets_ = clocks.sensor_offsets(raw, self.detection_offsets_, layout.n_sensors)
         self.features_ = clocks.corrected_features(raw, self.detection_offsets_)
-        found = solve_passes(self.features_, layout, model, n_passes=self.n_passes, **settings)
+        found = solve_passes(
+            self.features_,
+            layout,
+            model,
+            n_passes=self.n_passes,
+            exchange=bool(self.exchanges),
+            **settings,
+        )
         stages.append(found.passes)
         self.graph_, self.solution_, self.passes_ = found.graph, found.solution, found.passes
         self.labels_, self.chain_labels_, self.satellite_ = (

@@ -219,6 +219,7 @@ class _Problem:
     solver: str | None
     max_skip: int
     n_passes: int
+    exchanges: bool
     speed: np.ndarray  # local speed of every detection, m/s
     t: np.ndarray  # t_on of every detection, s
     t_sorted: np.ndarray  # t_on in time order
@@ -283,7 +284,9 @@ for the Kalman speed to forget its prior, the occupancy mean, the last strength 
 and the lane vote (:class:`flowtrack.predictors.TrackPredictor`)."""
 
 
-def _problem(features, layout, model, solver, max_skip, n_passes, window_s, overlap_s, origin_s):
+def _problem(
+    features, layout, model, solver, max_skip, n_passes, window_s, overlap_s, origin_s, exchanges
+):
     t = features["t_on"].to_numpy(dtype=float)
     by_time = np.argsort(t, kind="stable")
     sensor = features["sensor"].to_numpy()
@@ -305,6 +308,7 @@ def _problem(features, layout, model, solver, max_skip, n_passes, window_s, over
         solver=solver,
         max_skip=max_skip,
         n_passes=n_passes,
+        exchanges=exchanges,
         speed=speed,
         t=t,
         t_sorted=t[by_time],
@@ -398,6 +402,7 @@ def _solve_window(p: _Problem, state: _State, k: int) -> dict:
         n_passes=p.n_passes,
         carried=carried,
         context=context,
+        exchange=p.exchanges,
     )
     _commit(p, state, rows, found, float(w["commit"]), k)
     record.update(
@@ -614,6 +619,9 @@ class WindowedFlowTracker:
     n_passes : int
         Solves per window at most: the iterative re-weighting of
         :class:`flowtrack.flow.FlowTracker`. Default 3.
+    exchanges : bool
+        After each window's last pass, the tail exchanges of
+        :class:`flowtrack.flow.FlowTracker`. Default True.
     calibrate_clocks : bool
         Before the windows, sweep them once without re-weighting, estimate every sensor's
         clock offset from all those tracks (:mod:`flowtrack.clocks`) and remove it from the
@@ -670,6 +678,7 @@ class WindowedFlowTracker:
         calibrate_clocks: bool = True,
         clock_memory: int | None = clocks.MEMORY,
         origin_s: float | None = None,
+        exchanges: bool = True,
         n_jobs: int = 1,
         progress=None,
     ):
@@ -682,6 +691,7 @@ class WindowedFlowTracker:
         self.calibrate_clocks = calibrate_clocks
         self.clock_memory = clock_memory
         self.origin_s = origin_s
+        self.exchanges = exchanges
         self.n_jobs = n_jobs
         self.progress = progress
 
@@ -713,7 +723,7 @@ class WindowedFlowTracker:
         self.detection_offsets_ = np.zeros(len(raw))
         sweeps = []
         if self.calibrate_clocks and len(raw):
-            first = _problem(raw, layout, *settings, 1, *grid)
+            first = _problem(raw, layout, *settings, 1, *grid, False)
             progress = _halves(self.progress, 0)
             state, records = _run(first, int(self.n_jobs), progress)
             sweeps.append(records)
@@ -722,7 +732,9 @@ class WindowedFlowTracker:
             )
         self.clock_offsets_ = clocks.sensor_offsets(raw, self.detection_offsets_, layout.n_sensors)
         self.features_ = clocks.corrected_features(raw, self.detection_offsets_)
-        p = _problem(self.features_, layout, *settings, int(self.n_passes), *grid)
+        p = _problem(
+            self.features_, layout, *settings, int(self.n_passes), *grid, bool(self.exchanges)
+        )
         progress = _halves(self.progress, 1) if sweeps else self.progress
         state, records = _run(p, int(self.n_jobs), progress)
         sweeps.append(records)
