@@ -288,6 +288,7 @@ def test_cli_solve_flow_is_the_windowed_tracker(case_files, tmp_path, capsys):
         (["--motion", "ca"], "constant-velocity"),
         (["--clock-memory", "-1"], "--clock-memory must be a number of vehicles >= 0"),
         (["--method", "km", "--clock-memory", "21"], "--clock-memory: only for --method flow"),
+        (["--method", "lp", "--no-exchanges"], "--no-exchanges: only for --method flow"),
     ],
 )
 def test_cli_solve_rejects_bad_options(case_files, tmp_path, capsys, extra, message):
@@ -311,3 +312,5 @@ def test_cli_clock_memory_reaches_the_tracker():
     assert options("--clock-memory", "0")["clock_memory"] is None
     assert options("--clock-memory", "7")["clock_memory"] == 7
     assert "clock_memory" not in options()
+    assert options("--no-exchanges")["exchanges"] is False
+    assert "exchanges" not in options()

@@ -128,6 +128,7 @@ def _solve_options(args) -> dict:
         "--overlap": args.overlap,
         "--jobs": args.jobs,
         "--clock-memory": args.clock_memory,
+        "--no-exchanges": args.no_exchanges or None,
     }
     if args.method != "flow":
         given = [name for name, value in flow_only.items() if value is not None]
@@ -160,6 +161,7 @@ def _solve_options(args) -> dict:
         "solver": args.solver,
         "n_jobs": args.jobs or 1,
         **({} if args.clock_memory is None else {"clock_memory": args.clock_memory or None}),
+        **({"exchanges": False} if args.no_exchanges else {}),
     }
 
 
@@ -398,6 +400,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="flow: vehicles at a sensor over which a clock offset that moves (NTP resets) "
         "is followed as a running median (default 21); 0: one offset per sensor",
+    )
+    p.add_argument(
+        "--no-exchanges",
+        action="store_true",
+        help="flow: skip the tail exchanges between tracks after the last pass "
+        "(flowtrack.exchanges): about a sixth faster, less accurate beside side-by-side traffic",
     )
     p.add_argument(
         "--motion",

@@ -8,7 +8,11 @@ contract's result tables.
 Iterative re-weighting: the first pass prices every link from its source detection alone;
 each further pass rebuilds the graph with a :class:`flowtrack.predictors.TrackPredictor` made
 from the previous pass's tracks (each link priced from its source's causal track state) and
-solves again, until the labels stop changing or ``n_passes`` is reached.
+solves again, until the labels stop changing or ``n_passes`` is reached. After the last
+pass, two tracks exchange their tails where their own re-predicted links prefer it
+(:mod:`flowtrack.exchanges`): the passes cannot undo a swap that they price from the swapped
+tracks themselves. The final flow is then no longer the last graph's optimum;
+``objective_`` is its cost on that graph.
 
 Clocks: before the passes, one pass on the raw times gives tracks from which each sensor's
 clock offset is estimated (:mod:`flowtrack.clocks`); the passes run on corrected times.
@@ -309,8 +313,9 @@ class FlowTracker:
         detection judged false.
     n_tracks_ : int
     objective_ : float
-        Cost of the optimum, nats (``−`` the log-likelihood ratio of the tracks against all
-        detections being false).
+        Cost of the final flow on the last pass's graph, nats (``−`` the log-likelihood ratio
+        of the tracks against all detections being false): the optimum, plus what the tail
+        exchanges cost there.
     features_ : DataFrame
         :func:`flowtrack.features.detection_features` of the detections, times corrected by
         ``clock_offsets_``.
@@ -334,8 +339,9 @@ class FlowTracker:
         (:mod:`flowtrack.satellites`); they are not part of the track's chain.
     passes_ : DataFrame
         One row per pass after the clock pass: ``objective`` (nats), ``n_tracks``,
-        ``changed`` (detections whose track changed against the previous pass), ``build_s``,
-        ``solve_s``.
+        ``changed`` (detections whose track changed against the previous pass), ``build_s``
+        (the last pass's includes the tail exchanges), ``solve_s``, ``exchanges`` (tail
+        exchanges made after the pass: only the last pass's can be nonzero).
     """
 
     def __init__(
