@@ -138,7 +138,7 @@ def exchange_tails(
     context = _Context(
         features, nodes, labels[nodes], rows_by_label, layout, model, speed_mps, log_null, split
     )
-    done = 0
+    done, changed = 0, None
     for _ in range(max(int(max_rounds), 0)):
         used = flow[links] > 0
         succ = np.full(n, -1, dtype=np.int64)
@@ -152,6 +152,10 @@ def exchange_tails(
         e_u2v = edge(u2, v)
         # Each exchange is found from both of its tracks; keep one.
         keep = (e_u2v >= 0) & (u < u2)
+        if changed is not None:
+            # An exchange between two tracks that the last round left alone was judged
+            # then, at the same gain, and not taken: only the changed tracks' are new.
+            keep &= changed[track[u]] | changed[track[u2]]
         u, v, u2, w, e_uw, e_u2v = (a[keep] for a in (u, v, u2, w, e_uw, e_u2v))
         e_uv, e_u2w = edge(u, v), edge(u2, w)
         price = graph.cost[e_uw] + graph.cost[e_u2v] - graph.cost[e_uv] - graph.cost[e_u2w]
@@ -177,6 +181,7 @@ def exchange_tails(
         done += made
         if made == 0:
             break
+        changed = taken
     return flow, done
 
 
