@@ -103,6 +103,18 @@ def test_tracker_records_its_exchanges_and_keeps_a_valid_flow():
         assert np.array_equal(off.labels_, tracker.labels_)
 
 
+def test_decided_rows_are_grouped_by_their_track():
+    """A carried track's history is its own decided rows, not their positions in a list."""
+    from flowtrack.exchanges import _rows_by_label
+
+    rows = np.array([5, 7, 9, 12, 20])
+    label = np.array([3, 3, 8, 8, 3])
+    groups = _rows_by_label(rows, label)
+    assert set(groups) == {3, 8}
+    assert groups[3].tolist() == [5, 7, 20] and groups[8].tolist() == [9, 12]
+    assert _rows_by_label(rows[:0], label[:0]) == {}
+
+
 def _one_track(line, side, x):
     """Features of one track's detections at ``x`` (m) on ``line`` with ``side``, 1 s apart."""
     n = len(line)

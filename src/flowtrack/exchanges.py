@@ -134,7 +134,7 @@ def exchange_tails(
     decided = np.flatnonzero(outside & (labels >= 0))
     t = features["t_on"].to_numpy()
     decided = decided[np.lexsort((t[decided], labels[decided]))]
-    rows_by_label = pd.Series(decided).groupby(labels[decided]).groups if decided.size else {}
+    rows_by_label = _rows_by_label(decided, labels[decided])
     context = _Context(
         features, nodes, labels[nodes], rows_by_label, layout, model, speed_mps, log_null, split
     )
@@ -183,6 +183,14 @@ def exchange_tails(
             break
         changed = taken
     return flow, done
+
+
+def _rows_by_label(rows: np.ndarray, label: np.ndarray) -> dict:
+    """``rows`` grouped by their ``label``: label → array of rows, in the given order."""
+    if rows.size == 0:
+        return {}
+    groups = pd.Series(label).groupby(label, sort=False).indices
+    return {k: rows[at] for k, at in groups.items()}
 
 
 class _Chains:

@@ -227,7 +227,7 @@ def lane_filter(
     )
     emit = np.ones((*padded.z.shape, n_lanes))
     emit[padded.row, padded.col] = reading
-    # Padding repeats the last position: a hop of 0 m and a reading of 1 leave it be.
+    # Padding has no position (NaN): its hop counts 0 m and its reading 1, which leave it be.
     hop = np.nan_to_num(np.abs(np.diff(padded.z, axis=1)), nan=0.0)
     filtered = np.empty_like(emit)
     prob = emit[:, 0]
