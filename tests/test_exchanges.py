@@ -155,3 +155,8 @@ def test_lane_filter_follows_the_readings_causally():
     assert np.allclose(lane_filter(model, head, head_labels, 2), prob[:5])
     # Detections in no track get none.
     assert np.isnan(lane_filter(model, f, np.full(len(f), -1), 2)).all()
+    # Without side errors a wrong side on an edge line is impossible in every lane: it says
+    # nothing, and the distribution goes on from the one before.
+    f, labels = _one_track([0, 1, 0], [1, -1, -1], [0, 0, 15])
+    sure = lane_filter(LinkModel(p_side_error=0.0), f, labels, 2)
+    assert np.isfinite(sure).all() and sure[2, 0] > 0.99

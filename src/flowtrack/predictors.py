@@ -231,10 +231,14 @@ def lane_filter(
     hop = np.nan_to_num(np.abs(np.diff(padded.z, axis=1)), nan=0.0)
     filtered = np.empty_like(emit)
     prob = emit[:, 0]
+    moved = np.full(prob.shape, 1.0 / n_lanes)
     for k in range(padded.z.shape[1]):
         if k:
-            prob = costs.lane_transition(model, prob, hop[:, k - 1]) * emit[:, k]
-        prob = prob / prob.sum(axis=1, keepdims=True)
+            moved = costs.lane_transition(model, prob, hop[:, k - 1])
+            prob = moved * emit[:, k]
+        total = prob.sum(axis=1, keepdims=True)
+        # A reading impossible in every lane (p_side_error = 0) says nothing.
+        prob = np.where(total > 0, prob / np.where(total > 0, total, 1.0), moved)
         filtered[:, k] = prob
     out[rows] = filtered[padded.row, padded.col]
     return out
