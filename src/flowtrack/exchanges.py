@@ -46,8 +46,8 @@ from flowtrack.predictors import STEADY_SPEED_MPS, TrackPredictor
 MAX_COST = 8.0
 """Largest graph price (nats) of an exchange that is judged again. Chosen among 5, 8 and 12
 on ``bench_accuracy``'s cases (IDF1 on ``free`` 0.9929, 0.9930, 0.9897; ``dense`` 0.9898,
-0.9911, 0.9902): dearer exchanges are won back by the re-scored stretch more often than
-they are right."""
+0.9911, 0.9902; ad hoc, before a fix to the carried tracks' history): dearer exchanges are
+won back by the re-scored stretch more often than they are right."""
 
 HISTORY = 16
 """Chain detections before the exchange point that start a re-predicted track's state."""
