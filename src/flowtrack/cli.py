@@ -405,7 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-exchanges",
         action="store_true",
         help="flow: skip the tail exchanges between tracks after the last pass "
-        "(flowtrack.exchanges): about a sixth faster, less accurate beside side-by-side traffic",
+        "(flowtrack.exchanges): 10-18 %% faster on the benchmark hour, less accurate beside "
+        "side-by-side traffic",
     )
     p.add_argument(
         "--motion",

@@ -119,7 +119,7 @@ def solve_passes(
     n_passes: int = 3,
     carried: np.ndarray | None = None,
     context: Context | None = None,
-    exchange: bool = True,
+    exchanges: bool = True,
 ) -> Passes:
     """The iterative re-weighting over one set of detections, then the satellites.
 
@@ -134,7 +134,7 @@ def solve_passes(
         in their tracks (never attached elsewhere as satellites, never dissolved).
     context : Context, optional
         The detections around them; none if omitted.
-    exchange : bool
+    exchanges : bool
         After the last pass, make the tail exchanges between tracks that their own
         predictions prefer (:func:`flowtrack.exchanges.exchange_tails`); only where a pass
         was re-costed from tracks (``n_passes > 1``). Their time counts in the last pass's
@@ -191,7 +191,7 @@ def solve_passes(
         candidates = satellites.candidates(model, around, layout, predictor)
         if changed == 0:
             break
-    if exchange and previous is not None:
+    if exchanges and previous is not None:
         start = time.perf_counter()
         flow, made = exchange_tails(
             graph, solution.flow, around, nodes, labels, layout, model, prior.speed_mps,
@@ -388,7 +388,7 @@ class FlowTracker:
         self.detection_offsets_ = np.zeros(len(raw))
         stages = []
         if self.calibrate_clocks:
-            first = solve_passes(raw, layout, model, n_passes=1, exchange=False, **settings)
+            first = solve_passes(raw, layout, model, n_passes=1, exchanges=False, **settings)
             stages.append(first.passes)
             self.detection_offsets_ = clocks.estimate_offsets(
                 raw, first.chain, layout.n_sensors, self.clock_memory
@@ -400,7 +400,7 @@ class FlowTracker:
             layout,
             model,
             n_passes=self.n_passes,
-            exchange=bool(self.exchanges),
+            exchanges=bool(self.exchanges),
             **settings,
         )
         stages.append(found.passes)

@@ -281,7 +281,7 @@ LOOKAHEAD_QUANTILE = 0.99
 HISTORY = 8
 """Committed chain detections of a carried track from which its state is predicted: enough
 for the Kalman speed to forget its prior, the occupancy mean, the last strength on each line
-and the lane vote (:class:`flowtrack.predictors.TrackPredictor`)."""
+and the lane filter (:class:`flowtrack.predictors.TrackPredictor`)."""
 
 
 def _problem(
@@ -402,7 +402,7 @@ def _solve_window(p: _Problem, state: _State, k: int) -> dict:
         n_passes=p.n_passes,
         carried=carried,
         context=context,
-        exchange=p.exchanges,
+        exchanges=p.exchanges,
     )
     _commit(p, state, rows, found, float(w["commit"]), k)
     record.update(
