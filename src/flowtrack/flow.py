@@ -148,7 +148,8 @@ def solve_passes(
     prior = DetectionPrior(around, layout, model, context.speed_mps)
     predictor, chain, labels, rows, candidates, reuse = prior, None, None, [], None, None
     split = satellites.split_occupancy(model, features)
-    for _ in range(max(int(n_passes), 1)):
+    n_passes = max(int(n_passes), 1)
+    for k in range(n_passes):
         start = time.perf_counter()
         log_null = detection_null_density(model, around, layout, predictor, candidates)[nodes]
         graph, links = build_graph_links(
@@ -181,6 +182,8 @@ def solve_passes(
         )
         chain = new
         identity, fresh, labels = _identities(chain, carried, context)
+        if changed == 0 or k == n_passes - 1:
+            break
         previous = predictor if isinstance(predictor, TrackPredictor) else None
         predictor = TrackPredictor(
             around, layout, model, labels, speed_mps=prior.speed_mps, previous=previous
@@ -189,9 +192,8 @@ def solve_passes(
         reuse = None if previous is None else (links, predictor.same_as_previous[nodes])
         # The next pass's null densities read the same features and predictor.
         candidates = satellites.candidates(model, around, layout, predictor)
-        if changed == 0:
-            break
-    if exchanges and previous is not None:
+    # The last graph was costed from tracks: its exchanges can be judged the same way.
+    if exchanges and isinstance(predictor, TrackPredictor):
         start = time.perf_counter()
         flow, made = exchange_tails(
             graph, solution.flow, around, nodes, labels, layout, model, prior.speed_mps,
@@ -206,12 +208,14 @@ def solve_passes(
             )
             chain = track_labels(graph, flow)
             identity, fresh, labels = _identities(chain, carried, context)
-            predictor = TrackPredictor(
-                around, layout, model, labels, speed_mps=prior.speed_mps, previous=predictor
-            )
-            candidates = satellites.candidates(model, around, layout, predictor)
         rows[-1]["exchanges"] = made
         rows[-1]["build_s"] += time.perf_counter() - start
+    # The satellites hang on the final tracks, predicted from themselves.
+    previous = predictor if isinstance(predictor, TrackPredictor) else None
+    predictor = TrackPredictor(
+        around, layout, model, labels, speed_mps=prior.speed_mps, previous=previous
+    )
+    candidates = satellites.candidates(model, around, layout, predictor)
     scores = track_scores(graph, solution.flow, chain)
     scores.index = identity[scores.index.to_numpy()]
     absorbed, satellite = absorb_satellites(labels, candidates, scores, nodes[carried], nodes)

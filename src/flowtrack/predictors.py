@@ -133,9 +133,12 @@ class TrackPredictor:
             on_line = pd.Series(np.where(line == j, strength, np.nan))
             self._line_strength[order, j] = on_line.groupby(group).ffill().to_numpy()
         if layout.n_lanes > 1:
-            prob = lane_filter(model, features, labels, layout.n_lanes)[rows]
+            # The filter runs along each track alone: an unchanged track keeps its lanes.
+            prob = lane_filter(model, features, np.where(same, -1, labels), layout.n_lanes)
             prob = np.maximum(prob, (1.0 - LANE_CONFIDENCE) / (layout.n_lanes - 1))
-            self._lane_prob[rows] = prob / prob.sum(axis=1, keepdims=True)
+            self._lane_prob[rows] = (prob / prob.sum(axis=1, keepdims=True))[rows]
+            if previous is not None:
+                self._lane_prob[same] = previous._lane_prob[same]
         self._line = features["line"].to_numpy()
 
     def travel(self, source, dx_m):
