@@ -215,10 +215,11 @@ def solve_passes(
     predictor = TrackPredictor(
         around, layout, model, labels, speed_mps=prior.speed_mps, previous=previous
     )
-    candidates = satellites.candidates(model, around, layout, predictor)
     scores = track_scores(graph, solution.flow, chain)
     scores.index = identity[scores.index.to_numpy()]
-    absorbed, satellite = absorb_satellites(labels, candidates, scores, nodes[carried], nodes)
+    absorbed, satellite = absorb_satellites(
+        model, around, layout, predictor, labels, scores, nodes[carried], nodes
+    )
     return Passes(
         graph,
         solution,
@@ -261,15 +262,18 @@ class _Nodes:
         return self.predictor.signature(self.nodes[source], self.nodes[target], same_line)
 
 
-def absorb_satellites(labels, candidates, scores, carried, nodes):
-    """Attach split and far-line satellites to the chains (:mod:`flowtrack.satellites`):
-    any labelled detection may host, only nodes that are not carried may be attached.
+def absorb_satellites(model, features, layout, predictor, labels, scores, carried, nodes):
+    """Attach split and far-line satellites to the chains, then give merged reports to their
+    stronger member (:mod:`flowtrack.satellites`): any labelled detection may host, only
+    nodes that are not carried may be attached.
 
-    ``labels`` are the chains' tracks per detection row (−1 none), ``candidates``
-    :func:`flowtrack.satellites.candidates` of those rows, ``scores`` each track's
+    ``features`` are the detection rows, ``predictor`` the final tracks' predictions over
+    them, ``labels`` the chains' tracks per row (−1 none), ``scores`` each track's
     log-likelihood ratio (nats, by label), ``carried`` and ``nodes`` rows; returns the new
-    labels and the satellite mask (:func:`flowtrack.satellites.absorb`).
+    labels and the satellite mask (:func:`flowtrack.satellites.absorb`,
+    :func:`flowtrack.satellites.swallowed`).
     """
+    candidates = satellites.candidates(model, features, layout, predictor)
     attachable = np.zeros(len(labels), dtype=bool)
     attachable[nodes] = True
     attachable[carried] = False
@@ -277,7 +281,9 @@ def absorb_satellites(labels, candidates, scores, carried, nodes):
     # Tracks decided elsewhere, and carried ones, are never dissolved here.
     scores = scores.reindex(np.unique(labels[labels >= 0]), fill_value=np.inf)
     scores[np.unique(labels[carried])] = np.inf
-    return satellites.absorb(labels, candidates, scores)
+    labels, satellite = satellites.absorb(labels, candidates, scores)
+    labels = satellites.swallowed(model, features, layout, predictor, labels, satellite, attachable)
+    return labels, satellite
 
 
 class FlowTracker:

@@ -868,11 +868,7 @@ class MultiCommodityTracker:
         n = len(features)
         empty = np.zeros(0, dtype=np.int64)
         self.labels_, self.satellite_ = absorb_satellites(
-            labels_,
-            satellites.candidates(model, features, layout, track),
-            scores,
-            empty,
-            np.arange(n),
+            model, features, layout, track, labels_, scores, empty, np.arange(n)
         )
         self.result_ = build_result(
             detections, features, self.labels_, layout.n_lanes, satellite=self.satellite_

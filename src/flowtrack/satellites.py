@@ -14,6 +14,12 @@ track (:func:`flowtrack.costs.split_loglik`, :func:`flowtrack.costs.far_loglik`)
 track made only of candidate satellites against its own score in the solution. A track is
 dissolved into satellites when they explain its detections better than it does.
 
+A far-line reading may also hold another vehicle's own reading: when the heavy vehicle's far
+event and a vehicle of the line's own lane overlap at the sensor, it reports one event, with
+the stronger field's strength and side. :func:`swallowed` gives such a report to the own-lane
+vehicle where its field is the likelier stronger one (in ``bench_accuracy``'s free-flow cases
+these reports had been the largest class of lost detections, a third of them).
+
 A split event's first part is no satellite but its occupancy is only part of the vehicle's:
 :func:`split_occupancy` gives the links into it (:func:`flowtrack.costs.link_loglik`) the
 whole event's occupancy as a second reading.
@@ -246,3 +252,117 @@ def absorb(
     labels[best["satellite"].to_numpy()] = best["host_track"].to_numpy()
     is_sat[best["satellite"].to_numpy()] = True
     return labels, is_sat
+
+
+def swallowed(
+    model: LinkModel,
+    features: pd.DataFrame,
+    layout: Layout,
+    predictor,
+    labels: np.ndarray,
+    satellite: np.ndarray,
+    attachable: np.ndarray,
+) -> np.ndarray:
+    """Give a far-line satellite to the vehicle whose own reading it swallowed.
+
+    When a heavy vehicle B of the next lane is seen by a line ``L`` just as a vehicle A of
+    a lane that ``L`` bounds passes it, the two events overlap and the sensor reports one:
+    it starts at the earlier entry (often B's, which is why :func:`absorb` hangs it on B as
+    a far-line reading) and carries the stronger member's strength and side. A's chain then
+    has no reading at that sensor. The report is A's if A's field was the stronger.
+
+    For each attachable satellite ``R`` of a track B, on a line not bounding B's lane, and
+    each other track A whose lane ``L`` bounds, that has no chain detection at ``R``'s
+    sensor and whose nearest chain detection within half a sensor spacing puts its passage
+    (at its speed) inside ``R``'s interval, ``4√2 σ_t`` wider at either end (the search
+    looks as far in time as a vehicle at half the local speed needs for that distance, so
+    a far slower track is not found): with A's reading merged (probability
+    ``1 − p_miss``) the report's log strength ``s`` is the larger of A's own, predicted by
+    A's track on ``L`` (:meth:`flowtrack.graph.LinkPredictor.signature`), and B's far one
+    (B's chain reading nearest ``R`` plus ``far_strength_log_ratio``, spread
+    ``sigma_far_strength``); with A missed (``p_miss``) it is B's far reading alone. ``R``
+    goes to the A for which A's being the stronger is the likelier explanation, the side
+    reading weighed by :func:`flowtrack.costs.side_probability` for the dominant vehicle.
+
+    Returns
+    -------
+    labels : int array
+        ``labels`` with those satellites moved; ``satellite`` is unchanged (they stay
+        satellites, of their new track).
+    """
+    from scipy.stats import norm
+
+    labels = np.asarray(labels).copy()
+    sat = np.flatnonzero(np.asarray(satellite) & np.asarray(attachable) & (labels >= 0))
+    chain = np.flatnonzero((labels >= 0) & ~np.asarray(satellite))
+    if sat.size == 0 or chain.size == 0 or layout.n_lanes < 2:
+        return labels
+    sensor = features["sensor"].to_numpy().astype(np.int64)
+    line = features["line"].to_numpy().astype(np.int64)
+    x = features["x_m"].to_numpy(dtype=float)
+    t_on = features["t_on"].to_numpy(dtype=float)
+    t_off = features["t_off"].to_numpy(dtype=float)
+    strength = features["log_strength"].to_numpy(dtype=float)
+    side = features["side"].to_numpy()
+    lane = np.argmax(predictor.lane_prob(np.arange(len(features))), axis=1)
+    speed = np.maximum(predictor.speed_mps, model.v_min_mps)
+    spacing = float(np.median(np.diff(np.sort(layout.x_m[layout.line == 0]))))
+    reach = 0.5 * spacing
+    slack = 4.0 * np.sqrt(2.0) * model.sigma_time_s
+    # How long a vehicle at half the local speed takes over ``reach``.
+    lag = reach / np.maximum(0.5 * speed[sat], model.v_min_mps)
+
+    # Chain detections near each satellite in time, then in space.
+    order = chain[np.argsort(t_on[chain], kind="stable")]
+    lo = np.searchsorted(t_on[order], t_on[sat] - slack - lag, "left")
+    hi = np.searchsorted(t_on[order], t_off[sat] + slack + lag, "right")
+    r = np.repeat(sat, hi - lo)
+    h = order[ragged_arange(lo, hi - lo)]
+    dx = x[r] - x[h]
+    near = np.abs(dx) <= reach
+    r, h, dx = r[near], h[near], dx[near]
+    # The nearest chain detection of each track to each satellite, in space.
+    first = np.lexsort((np.abs(dx), labels[h], r))
+    r, h, dx = r[first], h[first], dx[first]
+    keep = np.r_[True, (r[1:] != r[:-1]) | (labels[h][1:] != labels[h][:-1])]
+    r, h, dx = r[keep], h[keep], dx[keep]
+    own = labels[h] == labels[r]
+    if not own.any():
+        return labels
+    # B: the satellite's own track, nearest chain reading; R must be far for B's lane.
+    host = np.full(len(features), -1, dtype=np.int64)
+    host[r[own]] = h[own]
+    cand = ~own & (host[r] >= 0)
+    r, h, dx = r[cand], h[cand], dx[cand]
+    b = host[r]
+    far_for_b = (line[r] != lane[b]) & (line[r] != lane[b] + 1)
+    bounds_a = (line[r] == lane[h]) | (line[r] == lane[h] + 1)
+    t_a = t_on[h] + dx / speed[h]
+    inside = (t_a >= t_on[r] - slack) & (t_a <= t_off[r] + slack)
+    # A's chain has its own reading at the satellite's sensor: the report is not A's.
+    key = labels[chain] * np.int64(layout.n_sensors) + sensor[chain]
+    seen = np.isin(labels[h] * np.int64(layout.n_sensors) + sensor[r], key)
+    ok = far_for_b & bounds_a & inside & ~seen
+    r, h, b = r[ok], h[ok], b[ok]
+    if r.size == 0:
+        return labels
+
+    _, _, mu_a, var_a, same = predictor.signature(h, r, line[h] == line[r])
+    sd_a = np.sqrt(
+        var_a + np.where(same, model.sigma_log_strength_same, model.sigma_log_strength_other) ** 2
+    )
+    mu_b = strength[b] + model.far_strength_log_ratio
+    sd_b = model.sigma_far_strength
+    s = strength[r]
+    side_a = np.log(costs.side_probability(model, lane[h], line[r], side[r]))
+    side_b = np.log(costs.side_probability(model, lane[b], line[r], side[r], 1.0))
+    merged = np.log1p(-model.p_miss)
+    a_wins = merged + side_a + norm.logpdf(s, mu_a, sd_a) + norm.logcdf(s, mu_b, sd_b)
+    b_wins = merged + side_b + norm.logpdf(s, mu_b, sd_b) + norm.logcdf(s, mu_a, sd_a)
+    a_missed = np.log(model.p_miss) + side_b + norm.logpdf(s, mu_b, sd_b)
+    gain = a_wins - np.logaddexp(b_wins, a_missed)
+    best = np.lexsort((-gain, r))
+    best = best[np.r_[True, r[best][1:] != r[best][:-1]]]
+    best = best[gain[best] > 0]
+    labels[r[best]] = labels[h[best]]
+    return labels

@@ -1,0 +1,84 @@
+"""Satellites (flowtrack.satellites): a merged report goes to its stronger member."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from flowtrack.flow import FlowTracker
+
+SPACING_M = 15.0
+SECTIONS = 10
+SPEED_MPS = 25.0
+MERGED_AT = 5
+"""Cross-section where the car's line-0 reading is swallowed by the truck's far reading."""
+
+
+def _truck_and_car(car_nT: float):
+    """Sensors, detections and each detection's vehicle (0 truck, 1 car) of a truck in lane
+    1 and a car in lane 0 beside it, 0.15 s behind. At one cross-section line 0 sees the
+    truck (far, 1/3 of its own field) and the car together and reports one event: the
+    truck's entry, the later exit, the stronger field and its side."""
+    line = np.repeat([0, 1, 2], SECTIONS)
+    x = np.tile(np.arange(SECTIONS) * SPACING_M, 3)
+    sensors = pd.DataFrame(
+        {"sensor_id": [f"s{i:02d}" for i in range(x.size)], "x_m": x, "y_m": 3.5 * line}
+    )
+    sensors["line"] = line
+    rng = np.random.default_rng(0)
+    rows = []
+    for vehicle, lane, lag, length, field in (
+        (0, 1, 0.0, 16.0, 20000.0),
+        (1, 0, 0.15, 4.5, car_nT),
+    ):
+        for s in np.flatnonzero((line == lane) | (line == lane + 1)):
+            t_on = lag + x[s] / SPEED_MPS + rng.normal(0, 0.005)
+            side = 1 if line[s] == lane else -1
+            rows.append(
+                [
+                    s,
+                    t_on,
+                    t_on + (length + 2) / SPEED_MPS,
+                    field * rng.lognormal(0, 0.05),
+                    side,
+                    vehicle,
+                ]
+            )
+    frame = pd.DataFrame(rows, columns=["s", "t_on", "t_off", "strength_nT", "side", "vehicle"])
+    merged_sensor = MERGED_AT  # line 0's sensor at that cross-section
+    car = (frame["s"] == merged_sensor) & (frame["vehicle"] == 1)
+    truck_on = float(
+        frame.loc[(frame["s"] == SECTIONS + MERGED_AT) & (frame["vehicle"] == 0), "t_on"].iloc[0]
+    )
+    truck_far = 20000.0 * np.exp(-1.1)
+    frame.loc[car, "t_on"] = truck_on
+    frame.loc[car, "t_off"] = max(float(frame.loc[car, "t_off"].iloc[0]), truck_on + 18 / SPEED_MPS)
+    frame.loc[car, "strength_nT"] = max(car_nT, truck_far)
+    frame.loc[car, "vehicle"] = 1 if car_nT > truck_far else 0
+    frame = frame.sort_values("t_on", kind="stable").reset_index(drop=True)
+    detections = pd.DataFrame(
+        {
+            "det_id": [f"d{i:03d}" for i in range(len(frame))],
+            "sensor_id": sensors["sensor_id"].to_numpy()[frame["s"].to_numpy()],
+            "t_on": frame["t_on"],
+            "t_off": frame["t_off"],
+            "strength_nT": frame["strength_nT"],
+            "side": frame["side"].astype(np.int8),
+        }
+    )
+    report = int(np.flatnonzero(frame["s"].to_numpy() == merged_sensor)[0])
+    return sensors, detections, frame["vehicle"].to_numpy(), report
+
+
+@pytest.mark.parametrize("car_nT, owner", [(15000.0, 1), (3000.0, 0)])
+def test_a_merged_report_joins_its_stronger_member(car_nT, owner):
+    sensors, detections, vehicle, report = _truck_and_car(car_nT)
+    tracker = FlowTracker(calibrate_clocks=False).fit(detections, sensors)
+    labels, chain = tracker.labels_, tracker.chain_labels_
+    tracks = [
+        np.unique(chain[(vehicle == v) & (np.arange(vehicle.size) != report)]) for v in (0, 1)
+    ]
+    assert [t.size for t in tracks] == [1, 1]  # both vehicles tracked whole
+    assert tracker.satellite_[report]
+    assert labels[report] == tracks[owner][0]
