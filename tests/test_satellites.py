@@ -1,4 +1,4 @@
-"""Satellites (flowtrack.satellites): a merged report goes to its stronger member."""
+"""Satellites (flowtrack.satellites): split parts past another event, merged reports."""
 
 from __future__ import annotations
 
@@ -6,6 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from flowtrack import satellites
+from flowtrack.costs import LinkModel
 from flowtrack.flow import FlowTracker
 
 SPACING_M = 15.0
@@ -82,3 +84,23 @@ def test_a_merged_report_joins_its_stronger_member(car_nT, owner):
     assert [t.size for t in tracks] == [1, 1]  # both vehicles tracked whole
     assert tracker.satellite_[report]
     assert labels[report] == tracks[owner][0]
+
+
+def test_a_split_part_is_found_past_the_other_lanes_event():
+    # An inner line's sensor: a truck's two parts (side -1) with a car of the other lane
+    # (side +1) passing between them.
+    features = pd.DataFrame(
+        {
+            "sensor": [0, 0, 0],
+            "t_on": [0.0, 0.30, 0.46],
+            "t_off": [0.40, 0.56, 0.90],
+            "side": [-1, 1, -1],
+            "log_strength": [9.2, 8.0, 9.2],
+        }
+    )
+    found = satellites.split_candidates(LinkModel(), features)
+    pairs = set(zip(found["host"], found["satellite"], strict=True))
+    assert (0, 2) in pairs
+    # The first part's occupancy read as the whole event runs to the second part's end.
+    joined, _ = satellites.split_occupancy(LinkModel(), features)
+    assert joined[0] == pytest.approx(0.90)

@@ -40,25 +40,34 @@ MAX_SPLIT_GAP_S = 5.0
 
 
 def split_candidates(model: LinkModel, features: pd.DataFrame) -> pd.DataFrame:
-    """Each detection and the next one at its sensor, where that can be a split's second part.
+    """Each detection and the next one at its sensor, and the next one there on its side,
+    where that can be a split's second part (on an inner line the other lane's vehicle may
+    pass between the two parts, on the other side).
 
     Returns ``host``, ``satellite`` (detection rows) and ``score`` (nats, positive ones
     only).
     """
     sensor = features["sensor"].to_numpy()
     t_on = features["t_on"].to_numpy(dtype=float)
-    order = np.lexsort((np.arange(t_on.size), t_on, sensor))
-    a, b = order[:-1], order[1:]
-    same = sensor[a] == sensor[b]
-    a, b = a[same], b[same]
+    side = features["side"].to_numpy()
+    by_side = sensor.astype(np.int64) * 3 + side + 1
+    pairs = np.concatenate([_consecutive(sensor, t_on), _consecutive(by_side, t_on)], axis=1)
+    a, b = np.unique(pairs, axis=1)
     gap = t_on[b] - features["t_off"].to_numpy(dtype=float)[a]
     slack = 4.0 * np.sqrt(2.0) * model.sigma_time_s
     ok = (gap >= -slack) & (gap <= MAX_SPLIT_GAP_S)
     a, b, gap = a[ok], b[ok], gap[ok]
     strength = features["log_strength"].to_numpy()
-    side = features["side"].to_numpy()
     score = costs.split_loglik(model, gap, strength[b] - strength[a], side[a] == side[b])
     return _positive(a, b, score)
+
+
+def _consecutive(group: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Rows ``(a, b)`` (2, m) where ``b`` is the next row after ``a`` in time in its group."""
+    order = np.lexsort((np.arange(t.size), t, group))
+    a, b = order[:-1], order[1:]
+    same = group[a] == group[b]
+    return np.stack([a[same], b[same]])
 
 
 def split_occupancy(model: LinkModel, features: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
