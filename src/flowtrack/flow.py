@@ -345,8 +345,9 @@ class FlowTracker:
     chain_labels_ : int32 array
         The flow's own labels, before satellites were attached.
     satellite_ : bool array (n_detections,)
-        Detections attached to a track as a split part or a far-line reading
-        (:mod:`flowtrack.satellites`); they are not part of the track's chain.
+        Detections attached to a track as a split part, a far-line reading or a merged report
+        whose stronger member it is (:mod:`flowtrack.satellites`); they are not part of the
+        track's chain.
     passes_ : DataFrame
         One row per pass after the clock pass: ``objective`` (nats), ``n_tracks``,
         ``changed`` (detections whose track changed against the previous pass), ``build_s``
