@@ -115,6 +115,7 @@ def test_track_predictor_reuses_unchanged_tracks_exactly():
     reused = TrackPredictor(f, layout, LinkModel(), new, previous=first)
     fresh = TrackPredictor(f, layout, LinkModel(), new)
     assert np.array_equal(reused._x, fresh._x) and np.array_equal(reused._P, fresh._P)
+    assert np.array_equal(reused._lane_prob, fresh._lane_prob)
     assert np.array_equal(reused.speed_mps, fresh.speed_mps)
 
 

@@ -104,3 +104,24 @@ def test_a_split_part_is_found_past_the_other_lanes_event():
     # The first part's occupancy read as the whole event runs to the second part's end.
     joined, _ = satellites.split_occupancy(LinkModel(), features)
     assert joined[0] == pytest.approx(0.90)
+
+
+def test_a_lone_vehicle_keeps_its_split_part():
+    # Its second part at one sensor comes 0.6 s after the first: no other track's chain
+    # detection is near it, and the search for a stronger member finds nothing at all.
+    line = np.repeat([0, 1, 2], SECTIONS)
+    x = np.tile(np.arange(SECTIONS) * SPACING_M, 3)
+    sensors = pd.DataFrame(
+        {"sensor_id": [f"s{i:02d}" for i in range(x.size)], "x_m": x, "y_m": 3.5 * line}
+    )
+    rows = []
+    for s in np.flatnonzero(line <= 1):  # lane 0
+        t_on, side = x[s] / SPEED_MPS, 1 if line[s] == 0 else -1
+        parts = [(t_on, t_on + 0.3), (t_on + 0.9, t_on + 1.2)] if s == 5 else [(t_on, t_on + 0.72)]
+        rows += [[f"s{s:02d}", on, off, 20000.0, side] for on, off in parts]
+    detections = pd.DataFrame(rows, columns=["sensor_id", "t_on", "t_off", "strength_nT", "side"])
+    detections = detections.sort_values("t_on", kind="stable").reset_index(drop=True)
+    detections.insert(0, "det_id", [f"d{i:02d}" for i in range(len(detections))])
+    tracker = FlowTracker(calibrate_clocks=False).fit(detections, sensors)
+    assert (tracker.labels_ == 0).all()
+    assert tracker.satellite_.sum() == 1

@@ -62,6 +62,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import pandas as pd
+from scipy.special import log_ndtr
 
 from flowtrack.features import EFFECTIVE_LENGTH_M
 from flowtrack.layout import Layout
@@ -770,6 +771,39 @@ def far_loglik(
         max(model.sigma_log_strength_any**2, model.sigma_far_strength**2),
     )
     return time + np.log(reading) + strength - model.log_false_density
+
+
+def stronger_member_log_odds(
+    model: LinkModel,
+    log_strength: np.ndarray,
+    own_mean: np.ndarray,
+    own_sd: np.ndarray,
+    far_mean: np.ndarray,
+    own_side: np.ndarray,
+    far_side: np.ndarray,
+) -> np.ndarray:
+    """Log odds (nats) that a far-line reading of a heavy vehicle B holds, as its stronger
+    member, the own reading of a vehicle A of a lane that the line bounds.
+
+    Overlapping events at one sensor are reported as one, with the stronger member's
+    strength and side. With A's reading merged into the report (``1 − p_miss``) its
+    ``log_strength`` (log nT) is the larger of A's, predicted at ``own_mean`` ± ``own_sd``,
+    and B's far one, ``far_mean`` ± ``sigma_far_strength``; with A missed (``p_miss``) it is
+    B's alone. ``own_side`` and ``far_side`` are the log probabilities of the report's side
+    reading with A or B dominant (:func:`side_probability`). Positive: the report is A's.
+    """
+    s = np.asarray(log_strength, dtype=float)
+    own_sd = np.asarray(own_sd, dtype=float)
+    far_sd = model.sigma_far_strength
+    z_own = (s - np.asarray(own_mean, dtype=float)) / own_sd
+    z_far = (s - np.asarray(far_mean, dtype=float)) / far_sd
+    own_pdf = _log_normal_pdf(z_own**2, own_sd**2)
+    far_pdf = _log_normal_pdf(z_far**2, far_sd**2)
+    merged = np.log1p(-model.p_miss)
+    own_wins = merged + own_side + own_pdf + log_ndtr(z_far)
+    far_wins = merged + far_side + far_pdf + log_ndtr(z_own)
+    own_missed = np.log(model.p_miss) + far_side + far_pdf
+    return own_wins - np.logaddexp(far_wins, own_missed)
 
 
 def null_log_density(

@@ -184,12 +184,10 @@ def solve_passes(
         identity, fresh, labels = _identities(chain, carried, context)
         if changed == 0 or k == n_passes - 1:
             break
-        previous = predictor if isinstance(predictor, TrackPredictor) else None
-        predictor = TrackPredictor(
-            around, layout, model, labels, speed_mps=prior.speed_mps, previous=previous
-        )
+        costed_from_tracks = isinstance(predictor, TrackPredictor)
+        predictor = _track_predictor(around, layout, model, labels, prior, predictor)
         # The next graph takes over the links of sources whose predictions did not change.
-        reuse = None if previous is None else (links, predictor.same_as_previous[nodes])
+        reuse = (links, predictor.same_as_previous[nodes]) if costed_from_tracks else None
         # The next pass's null densities read the same features and predictor.
         candidates = satellites.candidates(model, around, layout, predictor)
     # The last graph was costed from tracks: its exchanges can be judged the same way.
@@ -211,10 +209,7 @@ def solve_passes(
         rows[-1]["exchanges"] = made
         rows[-1]["build_s"] += time.perf_counter() - start
     # The satellites hang on the final tracks, predicted from themselves.
-    previous = predictor if isinstance(predictor, TrackPredictor) else None
-    predictor = TrackPredictor(
-        around, layout, model, labels, speed_mps=prior.speed_mps, previous=previous
-    )
+    predictor = _track_predictor(around, layout, model, labels, prior, predictor)
     scores = track_scores(graph, solution.flow, chain)
     scores.index = identity[scores.index.to_numpy()]
     absorbed, satellite = absorb_satellites(
@@ -228,6 +223,15 @@ def solve_passes(
         satellite[nodes],
         int(fresh.size),
         pd.DataFrame(rows),
+    )
+
+
+def _track_predictor(around, layout, model, labels, prior, predictor):
+    """The tracks' predictor over ``around`` for ``labels``, taking over what it can from
+    ``predictor`` when that is a :class:`TrackPredictor` too."""
+    previous = predictor if isinstance(predictor, TrackPredictor) else None
+    return TrackPredictor(
+        around, layout, model, labels, speed_mps=prior.speed_mps, previous=previous
     )
 
 

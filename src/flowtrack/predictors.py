@@ -55,8 +55,8 @@ class TrackPredictor:
         :class:`flowtrack.graph.DetectionPrior`; :func:`features.local_speed` if omitted.
     previous : TrackPredictor, optional
         A predictor over the same features, speed prior and ``q`` (the previous pass's):
-        the Kalman states of tracks whose members are the same in both labellings are
-        taken from it instead of filtered again (they would be identical), and
+        the Kalman states and filtered lanes of tracks whose members are the same in both
+        labellings are taken from it instead of filtered again (they would be identical), and
         ``same_as_previous`` says which predictions are unchanged.
 
     Notes

@@ -50,16 +50,27 @@ def split_candidates(model: LinkModel, features: pd.DataFrame) -> pd.DataFrame:
     sensor = features["sensor"].to_numpy()
     t_on = features["t_on"].to_numpy(dtype=float)
     side = features["side"].to_numpy()
+    # One group per sensor and side reading (−1, 0, +1).
     by_side = sensor.astype(np.int64) * 3 + side + 1
     pairs = np.concatenate([_consecutive(sensor, t_on), _consecutive(by_side, t_on)], axis=1)
     a, b = np.unique(pairs, axis=1)
     gap = t_on[b] - features["t_off"].to_numpy(dtype=float)[a]
-    slack = 4.0 * np.sqrt(2.0) * model.sigma_time_s
+    slack = _slack_s(model)
     ok = (gap >= -slack) & (gap <= MAX_SPLIT_GAP_S)
     a, b, gap = a[ok], b[ok], gap[ok]
     strength = features["log_strength"].to_numpy()
     score = costs.split_loglik(model, gap, strength[b] - strength[a], side[a] == side[b])
     return _positive(a, b, score)
+
+
+def _spacing_m(layout: Layout) -> float:
+    """The median sensor spacing along line 0, m."""
+    return float(np.median(np.diff(np.sort(layout.x_m[layout.line == 0]))))
+
+
+def _slack_s(model: LinkModel) -> float:
+    """Four timing sigmas of a difference of two detections' times, s."""
+    return 4.0 * np.sqrt(2.0) * model.sigma_time_s
 
 
 def _consecutive(group: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -115,8 +126,7 @@ def far_candidates(
     empty = _positive(*(np.zeros(0, dtype=np.int64),) * 2, np.zeros(0))
     if t_on.size == 0 or layout.n_lanes < 2:
         return empty
-    spacing = float(np.median(np.diff(np.sort(layout.x_m[layout.line == 0]))))
-    reach = 1.5 * spacing
+    reach = 1.5 * _spacing_m(layout)
     order = np.lexsort((np.arange(t_on.size), t_on, sensor))
     t0 = float(t_on.min())
     stride = float(t_on.max() - t0) + reach / model.v_min_mps + 10.0
@@ -190,11 +200,11 @@ def reach_s(
     time window at its speed. A caller that scores only some detections (a window) needs
     the hosts this close to them."""
     occupancy = features["t_off"].to_numpy(dtype=float) - features["t_on"].to_numpy(dtype=float)
-    split = occupancy + MAX_SPLIT_GAP_S + 4.0 * np.sqrt(2.0) * model.sigma_time_s
+    split = occupancy + MAX_SPLIT_GAP_S + _slack_s(model)
     if layout.n_lanes < 2 or not len(features):
         return split
-    spacing = float(np.median(np.diff(np.sort(layout.x_m[layout.line == 0]))))
-    mean, var = costs.travel_prediction(model, np.full(len(features), 1.5 * spacing), speed_mps)
+    reach = np.full(len(features), 1.5 * _spacing_m(layout))
+    mean, var = costs.travel_prediction(model, reach, speed_mps)
     var = var + 2.0 * model.sigma_time_s**2 + model.p_time_outlier * model.sigma_time_outlier_s**2
     return np.maximum(split, mean + 4.0 * np.sqrt(var))
 
@@ -299,8 +309,6 @@ def swallowed(
         ``labels`` with those satellites moved; ``satellite`` is unchanged (they stay
         satellites, of their new track).
     """
-    from scipy.stats import norm
-
     labels = np.asarray(labels).copy()
     sat = np.flatnonzero(np.asarray(satellite) & np.asarray(attachable) & (labels >= 0))
     chain = np.flatnonzero((labels >= 0) & ~np.asarray(satellite))
@@ -315,9 +323,8 @@ def swallowed(
     side = features["side"].to_numpy()
     lane = np.argmax(predictor.lane_prob(np.arange(len(features))), axis=1)
     speed = np.maximum(predictor.speed_mps, model.v_min_mps)
-    spacing = float(np.median(np.diff(np.sort(layout.x_m[layout.line == 0]))))
-    reach = 0.5 * spacing
-    slack = 4.0 * np.sqrt(2.0) * model.sigma_time_s
+    reach = 0.5 * _spacing_m(layout)
+    slack = _slack_s(model)
     # How long a vehicle at half the local speed takes over ``reach``.
     lag = reach / np.maximum(0.5 * speed[sat], model.v_min_mps)
 
@@ -330,6 +337,8 @@ def swallowed(
     dx = x[r] - x[h]
     near = np.abs(dx) <= reach
     r, h, dx = r[near], h[near], dx[near]
+    if r.size == 0:
+        return labels
     # The nearest chain detection of each track to each satellite, in space.
     first = np.lexsort((np.abs(dx), labels[h], r))
     r, h, dx = r[first], h[first], dx[first]
@@ -360,16 +369,15 @@ def swallowed(
     sd_a = np.sqrt(
         var_a + np.where(same, model.sigma_log_strength_same, model.sigma_log_strength_other) ** 2
     )
-    mu_b = strength[b] + model.far_strength_log_ratio
-    sd_b = model.sigma_far_strength
-    s = strength[r]
-    side_a = np.log(costs.side_probability(model, lane[h], line[r], side[r]))
-    side_b = np.log(costs.side_probability(model, lane[b], line[r], side[r], 1.0))
-    merged = np.log1p(-model.p_miss)
-    a_wins = merged + side_a + norm.logpdf(s, mu_a, sd_a) + norm.logcdf(s, mu_b, sd_b)
-    b_wins = merged + side_b + norm.logpdf(s, mu_b, sd_b) + norm.logcdf(s, mu_a, sd_a)
-    a_missed = np.log(model.p_miss) + side_b + norm.logpdf(s, mu_b, sd_b)
-    gain = a_wins - np.logaddexp(b_wins, a_missed)
+    gain = costs.stronger_member_log_odds(
+        model,
+        strength[r],
+        mu_a,
+        sd_a,
+        strength[b] + model.far_strength_log_ratio,
+        np.log(costs.side_probability(model, lane[h], line[r], side[r])),
+        np.log(costs.side_probability(model, lane[b], line[r], side[r], 1.0)),
+    )
     best = np.lexsort((-gain, r))
     best = best[np.r_[True, r[best][1:] != r[best][:-1]]]
     best = best[gain[best] > 0]

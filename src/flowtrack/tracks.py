@@ -226,7 +226,8 @@ def build_result(
         Smoothing process noise, m²/s³.
     satellite : bool array, optional
         Detections attached to their track beside its chain (a split event's second part, a
-        far-line reading; :mod:`flowtrack.satellites`): assigned to the track but left out
+        far-line reading, a merged report whose stronger member the track is;
+        :mod:`flowtrack.satellites`): assigned to the track but left out
         of its smoothing and lane reading, and given the state of the chain at their time.
 
     Returns
