@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from flowtrack import satellites
+from flowtrack import satellites, solve
 from flowtrack.costs import LinkModel
 from flowtrack.flow import FlowTracker
 
@@ -73,13 +73,15 @@ def _truck_and_car(car_nT: float):
     return sensors, detections, frame["vehicle"].to_numpy(), report
 
 
+@pytest.mark.parametrize("method", ["flow", "lp"])
 @pytest.mark.parametrize("car_nT, owner", [(15000.0, 1), (3000.0, 0)])
-def test_a_merged_report_joins_its_stronger_member(car_nT, owner):
+def test_a_merged_report_joins_its_stronger_member(car_nT, owner, method):
+    # Both trackers attach satellites through flow.absorb_satellites ("flow" is windowed).
     sensors, detections, vehicle, report = _truck_and_car(car_nT)
-    tracker = FlowTracker(calibrate_clocks=False).fit(detections, sensors)
-    labels, chain = tracker.labels_, tracker.chain_labels_
+    tracker = solve.tracker(method, calibrate_clocks=False).fit(detections, sensors)
+    labels = tracker.labels_
     tracks = [
-        np.unique(chain[(vehicle == v) & (np.arange(vehicle.size) != report)]) for v in (0, 1)
+        np.unique(labels[(vehicle == v) & (np.arange(vehicle.size) != report)]) for v in (0, 1)
     ]
     assert [t.size for t in tracks] == [1, 1]  # both vehicles tracked whole
     assert tracker.satellite_[report]
