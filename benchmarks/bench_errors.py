@@ -16,7 +16,8 @@ chain). For the lost ``vehicle`` detections in a chain, the other track's own ve
 vehicle holding most of that track's detections) is compared at the detection's place:
 ``own`` when it is the same vehicle (its track broke into pieces), else ``same lane`` or
 ``adjacent`` by the truth trajectories' lanes, and ``|dt|`` (s), how far apart in time the
-two vehicles passed that place.
+two vehicles passed that place. Also ``merged_held``: the share of merged reports (one
+event of two overlapping vehicles, owned by the stronger) that sit in their owner's track.
 
 Prints the shares per scenario (mean over seeds) and writes
 ``benchmarks/results/bench_errors.json``. Measures, never asserts.
@@ -61,8 +62,9 @@ def passing_time(trajectories: pd.DataFrame, vehicle: np.ndarray, x: np.ndarray)
     return t, lane
 
 
-def lost_detections(folder: Path) -> tuple[pd.DataFrame, int]:
-    """The lost detections of one case under the default flow, and its truth detections."""
+def lost_detections(folder: Path) -> tuple[pd.DataFrame, pd.Series]:
+    """The lost detections of one case under the default flow, and how many truth detections
+    of each kind it has."""
     from flowtrack import io, solve
 
     sensors = io.read_sensors(folder / "sensors.csv")
@@ -96,12 +98,16 @@ def lost_detections(folder: Path) -> tuple[pd.DataFrame, int]:
         relation=np.where(swaps, relation, ""),
         dt_s=np.where(swaps & (relation != "own"), np.abs(t_other - t_self), np.nan),
     )
-    return lost, len(real)
+    return lost, real["kind"].value_counts()
 
 
-def summarise_case(lost: pd.DataFrame, n_truth: int) -> dict:
-    """Shares of one case's truth detections and of its lost ones."""
+def summarise_case(lost: pd.DataFrame, kinds: pd.Series) -> dict:
+    """Shares of one case's truth detections (``kinds``: how many of each kind) and of its
+    lost ones; ``merged_held``: the share of merged reports in their owner's track."""
+    n_truth = int(kinds.sum())
     out = {"truth_detections": n_truth, "lost_share": len(lost) / max(n_truth, 1)}
+    n_merged = int(kinds.get("merged", 0))
+    out["merged_held"] = 1.0 - int((lost["kind"] == "merged").sum()) / max(n_merged, 1)
     for (kind, where), n in lost.groupby(["kind", "where"]).size().items():
         out[f"{kind} / {where}"] = n / max(len(lost), 1)
     swaps = lost[lost["relation"] != ""]
@@ -133,9 +139,9 @@ def main(argv=None) -> int:
             folder = simulated_case(
                 name, scenario=scenario, duration_s=args.duration, seed=seed, **PAPER_ROAD
             )
-            lost, n_truth = lost_detections(folder)
-            rows.append({"scenario": scenario, "seed": seed, **summarise_case(lost, n_truth)})
-            print(f"{scenario} seed {seed}: {len(lost)} of {n_truth} lost", flush=True)
+            lost, kinds = lost_detections(folder)
+            rows.append({"scenario": scenario, "seed": seed, **summarise_case(lost, kinds)})
+            print(f"{scenario} seed {seed}: {len(lost)} of {int(kinds.sum())} lost", flush=True)
     runs = pd.DataFrame(rows)
     shares = [c for c in runs.columns if " / " in c]
     runs[shares] = runs[shares].fillna(0.0)

@@ -15,6 +15,7 @@ SECTIONS = 10
 SPEED_MPS = 25.0
 MERGED_AT = 5
 """Cross-section where the car's line-0 reading is swallowed by the truck's far reading."""
+TRUCK_NT = 20000.0
 
 
 def _truck_and_car(car_nT: float):
@@ -31,7 +32,7 @@ def _truck_and_car(car_nT: float):
     rng = np.random.default_rng(0)
     rows = []
     for vehicle, lane, lag, length, field in (
-        (0, 1, 0.0, 16.0, 20000.0),
+        (0, 1, 0.0, 16.0, TRUCK_NT),
         (1, 0, 0.15, 4.5, car_nT),
     ):
         for s in np.flatnonzero((line == lane) | (line == lane + 1)):
@@ -53,7 +54,7 @@ def _truck_and_car(car_nT: float):
     truck_on = float(
         frame.loc[(frame["s"] == SECTIONS + MERGED_AT) & (frame["vehicle"] == 0), "t_on"].iloc[0]
     )
-    truck_far = 20000.0 * np.exp(-1.1)
+    truck_far = TRUCK_NT * np.exp(LinkModel().far_strength_log_ratio)
     frame.loc[car, "t_on"] = truck_on
     frame.loc[car, "t_off"] = max(float(frame.loc[car, "t_off"].iloc[0]), truck_on + 18 / SPEED_MPS)
     frame.loc[car, "strength_nT"] = max(car_nT, truck_far)

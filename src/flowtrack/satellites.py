@@ -17,8 +17,8 @@ dissolved into satellites when they explain its detections better than it does.
 A far-line reading may also hold another vehicle's own reading: when the heavy vehicle's far
 event and a vehicle of the line's own lane overlap at the sensor, it reports one event, with
 the stronger field's strength and side. :func:`swallowed` gives such a report to the own-lane
-vehicle where its field is the likelier stronger one (in ``bench_accuracy``'s free-flow cases
-these reports had been the largest class of lost detections, a third of them).
+vehicle where its field is the likelier stronger one (``bench_errors.py`` had found these
+reports the largest class of lost detections on ``free``: 0.31 of them).
 
 A split event's first part is no satellite but its occupancy is only part of the vehicle's:
 :func:`split_occupancy` gives the links into it (:func:`flowtrack.costs.link_loglik`) the
@@ -182,7 +182,7 @@ def candidates(model: LinkModel, features: pd.DataFrame, layout: Layout, predict
 
     Returns ``host``, ``satellite`` and ``score`` (nats, positive ones only).
     """
-    lane = np.argmax(predictor.lane_prob(np.arange(len(features))), axis=1)
+    lane = _likeliest_lanes(predictor, len(features))
     return pd.concat(
         [
             split_candidates(model, features),
@@ -207,6 +207,11 @@ def reach_s(
     mean, var = costs.travel_prediction(model, reach, speed_mps)
     var = var + 2.0 * model.sigma_time_s**2 + model.p_time_outlier * model.sigma_time_outlier_s**2
     return np.maximum(split, mean + 4.0 * np.sqrt(var))
+
+
+def _likeliest_lanes(predictor, n: int) -> np.ndarray:
+    """The most probable lane of each of ``predictor``'s ``n`` rows."""
+    return np.argmax(predictor.lane_prob(np.arange(n)), axis=1)
 
 
 def _positive(host, satellite, score) -> pd.DataFrame:
@@ -321,7 +326,7 @@ def swallowed(
     t_off = features["t_off"].to_numpy(dtype=float)
     strength = features["log_strength"].to_numpy(dtype=float)
     side = features["side"].to_numpy()
-    lane = np.argmax(predictor.lane_prob(np.arange(len(features))), axis=1)
+    lane = _likeliest_lanes(predictor, len(features))
     speed = np.maximum(predictor.speed_mps, model.v_min_mps)
     reach = 0.5 * _spacing_m(layout)
     slack = _slack_s(model)
