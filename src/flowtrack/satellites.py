@@ -52,8 +52,10 @@ def split_candidates(model: LinkModel, features: pd.DataFrame) -> pd.DataFrame:
     side = features["side"].to_numpy()
     # One group per sensor and side reading (−1, 0, +1).
     by_side = sensor.astype(np.int64) * 3 + side + 1
-    pairs = np.concatenate([_consecutive(sensor, t_on), _consecutive(by_side, t_on)], axis=1)
-    a, b = np.unique(pairs, axis=1)
+    a, b = np.concatenate([_consecutive(sensor, t_on), _consecutive(by_side, t_on)], axis=1)
+    # One key per pair: a 1-D unique sorts plain integers, ``unique(axis=1)`` sorts records.
+    key = np.unique(a.astype(np.int64) * len(features) + b)
+    a, b = np.divmod(key, len(features))
     gap = t_on[b] - features["t_off"].to_numpy(dtype=float)[a]
     slack = _slack_s(model)
     ok = (gap >= -slack) & (gap <= MAX_SPLIT_GAP_S)
