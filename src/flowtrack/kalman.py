@@ -478,11 +478,18 @@ def filter_batch(t, z, x0, P0, q, r) -> Filtered:
     ys = np.empty((*batch, m))
     Ss = np.empty((*batch, m))
     x, P = np.asarray(x0, dtype=float), np.asarray(P0, dtype=float)
+    F, Q = _transitions(model, dt, q)
     for i in range(m):
-        x, P = predict(x, P, *model(dt[..., i], q))
+        x, P = predict(x, P, F[..., i, :, :], Q[..., i, :, :])
         x, P, ys[..., i], Ss[..., i] = update(x, P, z[..., i], r[..., i])
         xs[..., i, :], Ps[..., i, :, :] = x, P
     return Filtered(xs, Ps, ys, Ss)
+
+
+def _transitions(model, dt, q) -> tuple[np.ndarray, np.ndarray]:
+    """``F`` and ``Q`` of every step ``dt`` (..., m) at once, shapes (..., m, k, k): one
+    vectorised call instead of one per step of the filter's loop."""
+    return model(dt, np.asarray(q, dtype=float)[..., None])
 
 
 def rts_smooth(t, xs, Ps, q) -> tuple[np.ndarray, np.ndarray]:
@@ -515,11 +522,11 @@ def rts_smooth(t, xs, Ps, q) -> tuple[np.ndarray, np.ndarray]:
     xs = np.array(xs, dtype=float)
     Ps = np.array(Ps, dtype=float)
     model = _model_of(xs.shape[-1])
-    dt = _steps(t)
+    F_all, Q_all = _transitions(model, _steps(t), q)
     for i in range(t.shape[-1] - 2, -1, -1):
-        F, Q = model(dt[..., i], q)
+        F = F_all[..., i, :, :]
         x, P = xs[..., i, :], Ps[..., i, :, :]
-        x_pred, P_pred = predict(x, P, F, Q)
+        x_pred, P_pred = predict(x, P, F, Q_all[..., i, :, :])
         C = np.swapaxes(np.linalg.solve(P_pred, F @ P), -1, -2)
         xs[..., i, :] = x + (C @ (xs[..., i + 1, :] - x_pred)[..., None])[..., 0]
         P = P + C @ (Ps[..., i + 1, :, :] - P_pred) @ np.swapaxes(C, -1, -2)
