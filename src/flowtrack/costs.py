@@ -132,7 +132,13 @@ class LinkModel:
         Default 1500.
     p_break : float
         Probability that a track starts or ends away from the road's ends and the window's
-        edges (a vehicle lost for longer than the skip limit). Default 1e-3.
+        edges (a vehicle lost for longer than the skip limit). Default 1e-4, the best of
+        1e-4, 1e-3 and 1e-2 for the flow trackers on ``bench_accuracy``'s cases (``stopgo``
+        IDF1 0.830, 0.822, 0.780; ``free`` and ``dense`` alike to four digits), checked on
+        ``stopgo`` seeds 4–7 (0.854 at 1e-3, 0.865 at 1e-4; ad hoc). Priced at 1e-3, the flow
+        would rather end a track at a queue's long wait and start another behind it than
+        pay the wait. The KM baseline prices breaks at its own best,
+        :data:`flowtrack.km.KM_P_BREAK`.
     p_split : float
         Probability that a detection is followed at the same sensor by a second event of the
         same vehicle (a long vehicle whose field dips between axles). Default 0.03 (5–15 %
@@ -198,7 +204,7 @@ class LinkModel:
     sigma_log_strength_any: float = 0.7
     effective_length_m: float = EFFECTIVE_LENGTH_M
     flow_veh_per_h_lane: float = 1500.0
-    p_break: float = 1e-3
+    p_break: float = 1e-4
     p_split: float = 0.03
     split_gap_s: float = 0.1
     far_strength_log_ratio: float = -1.1

@@ -106,8 +106,17 @@ quantisation adds up to one sampling period (66 ms, 1.6 m at 25 m/s)."""
 SPLIT_MAX_DLOG_STRENGTH = 0.7
 """Largest difference of log strength between two parts of one split event of a new vehicle."""
 
-DEFAULT_MODEL = LinkModel()
-"""The link model's defaults (a frozen dataclass, safe to share)."""
+KM_P_BREAK = 1e-2
+"""The KM baseline's break prior (``LinkModel.p_break``): the best of 1e-4, 1e-3 and 1e-2 on
+``bench_accuracy``'s cases (IDF1 ``stopgo`` 0.761, 0.769, 0.776; ``free`` 0.939 at 1e-3,
+0.942 at 1e-2; ``dense`` 0.941, 0.945), checked on ``stopgo`` seeds 4–7 (0.802 at 1e-3,
+0.813 at 1e-2; ad hoc). Each hop is decided once: a cheap break lets the tracker restart a
+vehicle whose track went wrong, where the flow trackers, which revise every link, do better
+with dearer ones (1e-4)."""
+
+DEFAULT_MODEL = LinkModel(p_break=KM_P_BREAK)
+"""The link model's defaults with the KM baseline's :data:`KM_P_BREAK` (a frozen
+dataclass, safe to share)."""
 
 NO_PREDICTION = np.inf
 """Predicted variance meaning "nothing known": the signature term scores 0."""
@@ -128,7 +137,8 @@ class KMTracker:
     Parameters
     ----------
     model : LinkModel
-        Link-likelihood parameters (shared with every tracker).
+        Link-likelihood parameters (shared with every tracker); default
+        :data:`DEFAULT_MODEL`, whose break prior is the baseline's own (:data:`KM_P_BREAK`).
     motion : {"cv", "ca"}
         Kalman motion model: constant velocity (the paper's choice) or constant acceleration.
     q : float, optional
