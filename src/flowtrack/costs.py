@@ -132,13 +132,14 @@ class LinkModel:
         Default 1500.
     p_break : float
         Probability that a track starts or ends away from the road's ends and the window's
-        edges (a vehicle lost for longer than the skip limit). Default 1e-4, the best of
-        1e-4, 1e-3 and 1e-2 for the flow trackers on ``bench_accuracy``'s cases (``stopgo``
-        IDF1 0.830, 0.822, 0.780; ``free`` and ``dense`` alike to four digits), checked on
-        ``stopgo`` seeds 4–7 (0.854 at 1e-3, 0.865 at 1e-4; ad hoc). Priced at 1e-3, the flow
-        would rather end a track at a queue's long wait and start another behind it than
-        pay the wait. The KM baseline prices breaks at its own best,
-        :data:`flowtrack.km.KM_P_BREAK`.
+        edges (a vehicle lost for longer than the skip limit). Default 1e-3 for the flow
+        trackers. Dearer breaks score higher on ``stopgo`` (IDF1 0.830 at 1e-4, 0.822 at
+        1e-3, 0.780 at 1e-2 on ``bench_accuracy``'s cases; ``free`` and ``dense`` alike to
+        four digits) but tie the windows' decisions together: at 1e-4 moving the grid by
+        half a window changes 1.10 % of the assignments on ``bench_windows``' 10-min
+        ``stopgo`` case against 0.83 % (ad hoc), and 0.54 % with one pass in
+        ``tests/test_windows.py``, past the 0.5 % it holds. The KM baseline prices breaks
+        at its own best, :data:`flowtrack.km.KM_P_BREAK`.
     p_split : float
         Probability that a detection is followed at the same sensor by a second event of the
         same vehicle (a long vehicle whose field dips between axles). Default 0.03 (5–15 %
@@ -204,7 +205,7 @@ class LinkModel:
     sigma_log_strength_any: float = 0.7
     effective_length_m: float = EFFECTIVE_LENGTH_M
     flow_veh_per_h_lane: float = 1500.0
-    p_break: float = 1e-4
+    p_break: float = 1e-3
     p_split: float = 0.03
     split_gap_s: float = 0.1
     far_strength_log_ratio: float = -1.1

@@ -111,8 +111,8 @@ KM_P_BREAK = 1e-2
 ``bench_accuracy``'s cases (IDF1 ``stopgo`` 0.761, 0.769, 0.776; ``free`` 0.939 at 1e-3,
 0.942 at 1e-2; ``dense`` 0.941, 0.945), checked on ``stopgo`` seeds 4–7 (0.802 at 1e-3,
 0.813 at 1e-2; ad hoc). Each hop is decided once: a cheap break lets the tracker restart a
-vehicle whose track went wrong, where the flow trackers, which revise every link, do better
-with dearer ones (1e-4)."""
+vehicle whose track went wrong; the flow trackers, which revise every link, score best with
+dearer ones (:class:`flowtrack.costs.LinkModel` ``p_break``)."""
 
 DEFAULT_MODEL = LinkModel(p_break=KM_P_BREAK)
 """The link model's defaults with the KM baseline's :data:`KM_P_BREAK` (a frozen
