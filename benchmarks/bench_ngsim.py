@@ -8,14 +8,16 @@ Run from the repository root::
 
 The data are not in the repository: ``../shared/data/ngsim-i80-coifman-li-2017/`` beside it
 (``$FLOWTRACK_SHARED`` names another ``shared`` folder); without them the script says so and
-exits 0. The 84 m stretch, six lanes (lane changes included), 1,003 s, goes through
+exits 0. The recording, six lanes (lane changes included) over 1,003 s, goes through
 ``flowtrack simulate --trajectories`` (:mod:`flowtrack.external`: rear bumpers, assumed
 lengths with ~3 % heavy vehicles, 3.7 m lanes): sensors on the seven lane lines every 15 m
-(default) or 8 m, the default faults, and a small sweep of them at 15 m (:data:`CASES`). The
-sensor faults are drawn by the seed (``--seeds``, default 1,2). Methods from ``--methods``
-(default ``flow,km``; names the solve registry does not know are skipped). Prints every run,
-the mean per case and flow's identity errors as a fraction of KM's; writes
-``benchmarks/results/bench_ngsim.json``. Measures, never asserts.
+(default) or 8 m over the 68 m (385–453 m) on which nine in ten of its vehicles are recorded
+(``SimulationConfig.trajectories_coverage``; the recording spans 91 m), the default
+faults, and a small sweep of them at 15 m (:data:`CASES`). The sensor faults are drawn by
+the seed (``--seeds``, default 1,2). Methods from ``--methods`` (default ``flow,km``; names
+the solve registry does not know are skipped). Prints every run, the mean per case and
+flow's identity errors as a fraction of KM's; writes ``benchmarks/results/bench_ngsim.json``.
+Measures, never asserts.
 """
 
 from __future__ import annotations

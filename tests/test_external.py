@@ -6,7 +6,7 @@ import pytest
 
 from flowtrack.external import lateral_positions, read_ngsim, read_sumo_fcd, read_trajectories
 from flowtrack.io import ContractError
-from flowtrack.simulate import simulate
+from flowtrack.simulate import ConfigError, simulate
 
 NGSIM = Path(__file__).resolve().parents[2] / "shared/data/ngsim-i80-coifman-li-2017"
 NGSIM_FILE = NGSIM / "trajectories.csv.gz"
@@ -127,6 +127,27 @@ def test_sumo_fcd_drives_the_sensor_model(tmp_path):
     assert set(sim.truth.vehicles["vehicle_id"]) == {"car.0", "car.1", "car.2"}
     seen = sim.truth.detections.loc[sim.truth.detections["kind"] == "vehicle", "vehicle_id"]
     assert set(seen) == {"car.0", "car.1", "car.2"}
+
+
+def test_sensors_span_the_stretch_most_vehicles_are_recorded_on(tmp_path):
+    # Ten cars recorded over 0–200 m, one of them on to 300 m: the recording's extent is
+    # not where its vehicles are seen.
+    steps = []
+    for s in np.arange(0.0, 40.01, 0.5):
+        cars = "".join(
+            f'<vehicle id="c{i}" x="{20 * (s - 2 * i):.1f}" type="car" speed="20" lane="e0_0"/>'
+            for i in range(10)
+            if 0 <= 20 * (s - 2 * i) <= (300 if i == 9 else 200)
+        )
+        steps.append(f'<timestep time="{s:.1f}">{cars}</timestep>')
+    xml = tmp_path / "fcd.xml"
+    xml.write_text(f"<fcd-export>{''.join(steps)}</fcd-export>")
+    covered = simulate(trajectories=str(xml)).sensors["x_m"]
+    everything = simulate(trajectories=str(xml), trajectories_coverage=0.0).sensors["x_m"]
+    assert covered.max() <= 200.5 and covered.min() >= -0.5
+    assert everything.max() > 280.0
+    with pytest.raises(ConfigError, match="trajectories_coverage"):
+        simulate(trajectories=str(xml), trajectories_coverage=1.0)
 
 
 @pytest.mark.skipif(not NGSIM_FILE.exists(), reason="shared NGSIM data not present")

@@ -55,6 +55,14 @@ class SimulationConfig:
     """External trajectories file driving the sensors instead of the traffic model."""
     trajectories_format: str = "auto"
     """``auto``, ``ngsim``, ``sumo-xml`` or ``sumo-csv``."""
+    trajectories_coverage: float = 0.9
+    """Share of the external trajectories' vehicles already recorded at the first sensors and
+    still recorded at the last ones: the sensors span from this quantile of the vehicles'
+    first positions to the ``1 −`` it quantile of their last (0: every recorded position).
+    A recording's extent is its camera's, not the road's: NGSIM I-80's re-extraction spans
+    383–474 m, but three quarters of its vehicles leave it before 458 m, so sensors laid to
+    the end would see them vanish one or two cross-sections early, which no vehicle on a
+    road does. At 0.9 its sensors span 385–453 m."""
     road: Road = field(default_factory=Road)
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     layout: LayoutConfig = field(default_factory=LayoutConfig)
@@ -221,12 +229,31 @@ def _check(cfg: SimulationConfig) -> None:
         raise ConfigError("traffic.demand_veh_h_lane must not be negative")
     if cfg.trajectories_format not in ("auto", "ngsim", "sumo-xml", "sumo-csv"):
         raise ConfigError("trajectories_format must be auto, ngsim, sumo-xml or sumo-csv")
+    if not 0 <= cfg.trajectories_coverage < 1:
+        raise ConfigError(
+            f"trajectories_coverage must be in [0, 1), got {cfg.trajectories_coverage}"
+        )
     c = cfg.traffic.closure
     if c is not None and not 0 <= c.lane < cfg.road.n_lanes:
         raise ConfigError(f"traffic.closure.lane {c.lane} is not a lane of the road")
     for name, p in (("miss_rate", cfg.sensing.miss_rate), ("split_rate", cfg.sensing.split_rate)):
         if not 0 <= p <= 1:
             raise ConfigError(f"sensing.{name} must be a probability, got {p}")
+
+
+def _covered_span(trajectories: pd.DataFrame, coverage: float) -> tuple[float, float]:
+    """The stretch (m) to lay sensors on for external trajectories: from the ``coverage``
+    quantile of the vehicles' first positions to the ``1 − coverage`` quantile of their last
+    (:attr:`SimulationConfig.trajectories_coverage`), in whole metres."""
+    ends = trajectories.groupby("vehicle_id")["x_m"].agg(["min", "max"])
+    x_from = float(np.ceil(ends["min"].quantile(coverage)))
+    x_to = float(np.floor(ends["max"].quantile(1.0 - coverage)))
+    if x_to <= x_from:
+        raise ConfigError(
+            f"trajectories_coverage {coverage}: no stretch is covered by that share of the "
+            f"vehicles (their first positions reach {x_from:g} m, last ones {x_to:g} m)"
+        )
+    return x_from, x_to
 
 
 def load_config(path=None, **settings) -> SimulationConfig:
@@ -390,8 +417,7 @@ def simulate(config: SimulationConfig | None = None, **settings) -> Simulation:
         span = float(trajectories["t"].max())
         duration = min(cfg.duration_s, span) if cfg.duration_s else span
         n_lanes = int(trajectories["lane"].max()) + 1
-        x_from = float(np.ceil(trajectories["x_m"].min()))
-        x_to = float(np.floor(trajectories["x_m"].max()))
+        x_from, x_to = _covered_span(trajectories, cfg.trajectories_coverage)
         traffic = None
         raw = trajectories
     else:
