@@ -21,13 +21,20 @@ VARIANTS = {
     "flow-2pass": ("flow", {"n_passes": 2}),
     "flow-one-offset": ("flow", {"clock_memory": None}),
     "flow-no-exchanges": ("flow", {"exchanges": False}),
+    "flow-break-1e-4": ("flow", {"model": {"p_break": 1e-4}}),
+    "flow-break-1e-2": ("flow", {"model": {"p_break": 1e-2}}),
+    "km-break-1e-3": ("km", {"model": {"p_break": 1e-3}}),
+    "km-break-1e-4": ("km", {"model": {"p_break": 1e-4}}),
 }
 """Benchmark names for a registered method with other options: ``km-clocks`` is the paper's
 KM given the flow method's clock estimate, so that only the optimisation differs;
 ``flow-1pass`` and ``flow-2pass`` are the flow with fewer re-weighting passes, to show what
 each pass buys; ``flow-one-offset`` the flow with one clock offset per sensor (no moving
 offsets, :mod:`flowtrack.clocks`); ``flow-no-exchanges`` the flow without the tail exchanges
-after its last pass (:mod:`flowtrack.exchanges`)."""
+after its last pass (:mod:`flowtrack.exchanges`); ``flow-break-*`` and ``km-break-*`` a
+method with another break prior (``LinkModel.p_break``; the flow's default is 1e-3, KM's
+:data:`flowtrack.km.KM_P_BREAK`), a ``model`` dict being the :class:`LinkModel` defaults
+with those values."""
 
 
 def known_methods(names: str) -> list[str]:
@@ -55,7 +62,11 @@ def score_case(folder: Path, method: str, **options) -> dict:
     sensors = io.read_sensors(folder / "sensors.csv")
     detections = io.read_detections(folder / "detections.csv", sensors)
     truth = io.read_truth(folder)
+    from flowtrack.costs import LinkModel
+
     base, variant = VARIANTS.get(method, (method, {}))
+    if isinstance(variant.get("model"), dict):
+        variant = {**variant, "model": LinkModel(**variant["model"])}
     start = time.perf_counter()
     tracker = solve.tracker(base, **{**variant, **options}).fit(detections, sensors)
     seconds = time.perf_counter() - start
