@@ -134,12 +134,13 @@ class LinkModel:
         Probability that a track starts or ends away from the road's ends and the window's
         edges (a vehicle lost for longer than the skip limit). Default 1e-3 for the flow
         trackers. Dearer breaks score higher on ``stopgo`` (IDF1 0.830 at 1e-4, 0.822 at
-        1e-3, 0.780 at 1e-2 on ``bench_accuracy``'s cases; ``free`` and ``dense`` alike to
-        four digits) but tie the windows' decisions together: at 1e-4 moving the grid by
-        half a window changes 1.10 % of the assignments on ``bench_windows``' 10-min
-        ``stopgo`` case against 0.83 % (ad hoc), and 0.54 % with one pass in
-        ``tests/test_windows.py``, past the 0.5 % it holds. The KM baseline prices breaks
-        at its own best, :data:`flowtrack.km.KM_P_BREAK`.
+        1e-3, 0.780 at 1e-2 on ``bench_accuracy``'s cases, variants ``flow-break-1e-4`` and
+        ``flow-break-1e-2``; ``free`` and ``dense`` alike at 1e-4, 0.993 and 0.990 at
+        1e-2) but tie the windows' decisions together: at 1e-4 moving the grid by half a
+        window changes 1.10 % of the assignments on ``bench_windows``' 10-min ``stopgo``
+        case against 0.83 % (ad hoc), and 0.54 % with one pass in ``tests/test_windows.py``,
+        past the 0.5 % it holds. The KM baseline prices breaks at its own best,
+        :data:`flowtrack.km.KM_P_BREAK`.
     p_split : float
         Probability that a detection is followed at the same sensor by a second event of the
         same vehicle (a long vehicle whose field dips between axles). Default 0.03 (5–15 %
