@@ -244,8 +244,19 @@ def _check(cfg: SimulationConfig) -> None:
 def _covered_span(trajectories: pd.DataFrame, coverage: float) -> tuple[float, float]:
     """The stretch (m) to lay sensors on for external trajectories: from the ``coverage``
     quantile of the vehicles' first positions to the ``1 − coverage`` quantile of their last
-    (:attr:`SimulationConfig.trajectories_coverage`), in whole metres."""
-    ends = trajectories.groupby("vehicle_id")["x_m"].agg(["min", "max"])
+    (:attr:`SimulationConfig.trajectories_coverage`), in whole metres.
+
+    Only vehicles recorded whole count, not those within a second of the recording's start
+    or end: the recording's time cut those, not its extent (a simulation's warm-up, the
+    vehicles still on the road when it stops). Where none is whole (a recording shorter than
+    a crossing of its stretch) the sensors span every recorded position, as at 0."""
+    t, x = trajectories["t"], trajectories["x_m"]
+    ends = trajectories.groupby("vehicle_id").agg(
+        min=("x_m", "min"), max=("x_m", "max"), t0=("t", "min"), t1=("t", "max")
+    )
+    ends = ends[(ends["t0"] > t.min() + 1.0) & (ends["t1"] < t.max() - 1.0)]
+    if coverage == 0 or ends.empty:
+        return float(np.ceil(x.min())), float(np.floor(x.max()))
     x_from = float(np.ceil(ends["min"].quantile(coverage)))
     x_to = float(np.floor(ends["max"].quantile(1.0 - coverage)))
     if x_to <= x_from:
