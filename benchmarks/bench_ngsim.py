@@ -3,7 +3,7 @@
 
 Run from the repository root::
 
-    PYTHONPATH=src nice python benchmarks/bench_ngsim.py            # ~12 min
+    PYTHONPATH=src nice python benchmarks/bench_ngsim.py            # ~6 min
     PYTHONPATH=src nice python benchmarks/bench_ngsim.py --cases 15m,8m --seeds 1
 
 The data are not in the repository: ``../shared/data/ngsim-i80-coifman-li-2017/`` beside it

@@ -60,9 +60,9 @@ class SimulationConfig:
     still recorded at the last ones: the sensors span from this quantile of the vehicles'
     first positions to the ``1 −`` it quantile of their last (0: every recorded position).
     A recording's extent is its camera's, not the road's: NGSIM I-80's re-extraction spans
-    383–474 m, but three quarters of its vehicles leave it before 458 m, so sensors laid to
-    the end would see them vanish one or two cross-sections early, which no vehicle on a
-    road does. At 0.9 its sensors span 385–453 m."""
+    383–474 m, but half of its vehicles leave it before 459 m and nine in ten before 462 m,
+    so sensors laid to the end would see them vanish a cross-section or two early, which no
+    vehicle on a road does. At 0.9 its sensors span 385–453 m."""
     road: Road = field(default_factory=Road)
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     layout: LayoutConfig = field(default_factory=LayoutConfig)
