@@ -27,7 +27,8 @@ VARIANTS = {
     "km-break-1e-4": ("km", {"model": {"p_break": 1e-4}}),
 }
 """Benchmark names for a registered method with other options: ``km-clocks`` is the paper's
-KM given the flow method's clock estimate, so that only the optimisation differs;
+KM given the flow method's clock estimate, so that only the optimisation (and the break
+prior) differs;
 ``flow-1pass`` and ``flow-2pass`` are the flow with fewer re-weighting passes, to show what
 each pass buys; ``flow-one-offset`` the flow with one clock offset per sensor (no moving
 offsets, :mod:`flowtrack.clocks`); ``flow-no-exchanges`` the flow without the tail exchanges
@@ -57,13 +58,12 @@ def score_case(folder: Path, method: str, **options) -> dict:
     the tracker's fit, s) and ``assigned_twice`` (detections in more than one assignment
     row; 0 for a valid result)."""
     from flowtrack import io, metrics, solve
+    from flowtrack.costs import LinkModel
 
     folder = Path(folder)
     sensors = io.read_sensors(folder / "sensors.csv")
     detections = io.read_detections(folder / "detections.csv", sensors)
     truth = io.read_truth(folder)
-    from flowtrack.costs import LinkModel
-
     base, variant = VARIANTS.get(method, (method, {}))
     if isinstance(variant.get("model"), dict):
         variant = {**variant, "model": LinkModel(**variant["model"])}
@@ -102,7 +102,10 @@ def summarise(runs: pd.DataFrame, by: list[str]) -> dict:
     print_table(ratio.to_frame())
     return {
         "mean": mean.reset_index().to_dict(orient="records"),
-        "flow_over_km_identity_errors": {k: float(v) for k, v in ratio.items()},
+        # JSON has no NaN: null where the runs lack plain flow or KM.
+        "flow_over_km_identity_errors": {
+            k: (float(v) if np.isfinite(v) else None) for k, v in ratio.items()
+        },
     }
 
 

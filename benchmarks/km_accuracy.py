@@ -38,7 +38,7 @@ SCORES = ("idf1", "track_accuracy", "id_switches", "fragmentations", "mota", "ho
 def run(folder: Path, variant: str) -> dict:
     """Solve one case with one variant and score it."""
     from flowtrack import costs, features, io, metrics
-    from flowtrack.km import KMTracker
+    from flowtrack.km import DEFAULT_MODEL, KMTracker
     from flowtrack.layout import Layout
 
     sensors = io.read_sensors(folder / "sensors.csv")
@@ -49,7 +49,7 @@ def run(folder: Path, variant: str) -> dict:
         geo = Layout.from_frame(sensors)
         vehicle = truth.detections.set_index("det_id").loc[detections["det_id"], "vehicle_id"]
         feats = features.detection_features(detections, geo)
-        options["model"] = costs.fit_link_model(feats, geo, vehicle.to_numpy())
+        options["model"] = costs.fit_link_model(feats, geo, vehicle.to_numpy(), base=DEFAULT_MODEL)
     tracker = KMTracker(**options).fit(detections, sensors)
     scores = metrics.evaluate(tracker.result_, truth, sensors=sensors).to_dict()
     return {

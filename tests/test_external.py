@@ -129,25 +129,52 @@ def test_sumo_fcd_drives_the_sensor_model(tmp_path):
     assert set(seen) == {"car.0", "car.1", "car.2"}
 
 
-def test_sensors_span_the_stretch_most_vehicles_are_recorded_on(tmp_path):
-    # Ten cars recorded over 0–200 m, one of them on to 300 m: the recording's extent is
-    # not where its vehicles are seen.
+def _fcd(tmp_path, cars, end_s):
+    """An FCD file of cars ``(id, start s, start m, end m)`` at 20 m/s in lane 0, 0.5 s steps."""
     steps = []
-    for s in np.arange(0.0, 40.01, 0.5):
-        cars = "".join(
-            f'<vehicle id="c{i}" x="{20 * (s - 2 * i):.1f}" type="car" speed="20" lane="e0_0"/>'
-            for i in range(10)
-            if 0 <= 20 * (s - 2 * i) <= (300 if i == 9 else 200)
+    for s in np.arange(0.0, end_s + 0.01, 0.5):
+        rows = "".join(
+            f'<vehicle id="{c}" x="{x0 + 20 * (s - t0):.1f}" type="car" speed="20" lane="e0_0"/>'
+            for c, t0, x0, x1 in cars
+            if s >= t0 and x0 + 20 * (s - t0) <= x1
         )
-        steps.append(f'<timestep time="{s:.1f}">{cars}</timestep>')
-    xml = tmp_path / "fcd.xml"
-    xml.write_text(f"<fcd-export>{''.join(steps)}</fcd-export>")
-    covered = simulate(trajectories=str(xml)).sensors["x_m"]
-    everything = simulate(trajectories=str(xml), trajectories_coverage=0.0).sensors["x_m"]
-    assert covered.max() <= 200.5 and covered.min() >= -0.5
-    assert everything.max() > 280.0
+        steps.append(f'<timestep time="{s:.1f}">{rows}</timestep>')
+    path = tmp_path / "fcd.xml"
+    path.write_text(f"<fcd-export>{''.join(steps)}</fcd-export>")
+    return str(path)
+
+
+def test_sensors_span_the_stretch_most_vehicles_are_recorded_on(tmp_path):
+    # Ten cars recorded whole from 0 m: eight to 200 m, one to 250 m, one to 300 m. A car on
+    # the road when the recording starts and one still on it at its end do not count.
+    cars = [("early", 0.0, 100.0, 400.0), ("late", 45.0, 0.0, 400.0)]
+    cars += [(f"c{i}", 3.0 + 2 * i, 0.0, 200.0) for i in range(8)]
+    cars += [("c8", 19.0, 0.0, 250.0), ("c9", 21.0, 0.0, 300.0)]
+    fcd = _fcd(tmp_path, cars, end_s=50.0)
+
+    def span(coverage):
+        x = simulate(trajectories=fcd, trajectories_coverage=coverage).sensors["x_m"]
+        return x.min(), x.max()
+
+    low, high = span(0.9)  # the default
+    assert low >= -0.5 and high <= 200.5
+    assert 245.0 < span(0.05)[1] <= 277.5  # the 0.95 quantile of the last positions
+    assert span(0.0)[1] > 380.0  # every recorded position, the two cut cars' too
     with pytest.raises(ConfigError, match="trajectories_coverage"):
-        simulate(trajectories=str(xml), trajectories_coverage=1.0)
+        simulate(trajectories=fcd, trajectories_coverage=1.0)
+
+
+def test_sensor_span_falls_back_or_fails_clearly(tmp_path):
+    # Every car cut by the recording's time: nothing says where its extent cuts them.
+    cut = _fcd(tmp_path, [("a", 0.0, 0.0, 400.0), ("b", 0.0, 100.0, 400.0)], end_s=10.0)
+    assert simulate(trajectories=cut).sensors["x_m"].max() > 280.0
+    # Two whole cars on stretches that do not meet: no stretch is covered by nine in ten.
+    apart = _fcd(
+        tmp_path, [("x", 0.0, 0.0, 10.0), ("a", 3.0, 0.0, 50.0), ("b", 6.0, 150.0, 200.0),
+                   ("y", 19.0, 0.0, 10.0)], end_s=20.0,
+    )  # fmt: skip
+    with pytest.raises(ConfigError, match="no stretch is covered"):
+        simulate(trajectories=apart)
 
 
 @pytest.mark.skipif(not NGSIM_FILE.exists(), reason="shared NGSIM data not present")

@@ -3,7 +3,9 @@ a detection, given what is predicted about that vehicle.
 
 Every tracker — the one-hop KM baseline and the global min-cost flow — scores a candidate
 link from a *source* (a detection, or a track's Kalman state) to a *target* detection with the
-same function, so that the methods differ only in how they optimise.
+same function, so that the methods differ only in how they optimise and in the price of a
+track's mid-road start or end, which each takes at its own best (``LinkModel.p_break``,
+:data:`flowtrack.km.KM_P_BREAK`).
 
 Each score is a log-likelihood ratio against the alternative that the target is a false
 detection, in natural-log units:

@@ -487,8 +487,10 @@ def filter_batch(t, z, x0, P0, q, r) -> Filtered:
 
 
 def _transitions(model, dt, q) -> tuple[np.ndarray, np.ndarray]:
-    """``F`` and ``Q`` of every step ``dt`` (..., m) at once, shapes (..., m, k, k): one
-    vectorised call instead of one per step of the filter's loop."""
+    """``F`` and ``Q`` of every step ``dt`` (s, shape (..., m)) at once, shapes
+    (..., m, k, k), for process-noise intensity ``q`` (m²/s³ CV, m²/s⁵ CA; a float or one per
+    batch row, shape (...)): one vectorised call instead of one per step of the filter's
+    loop."""
     return model(dt, np.asarray(q, dtype=float)[..., None])
 
 

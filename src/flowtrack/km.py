@@ -3,7 +3,8 @@ r"""The paper's baseline: one-hop Kuhn–Munkres association with a CV or CA Kal
 :class:`KMTracker` is ``G_Association`` (Ren, Tu & Geng, Algorithm 1) done as well as its
 one-hop structure allows, so that the global optimiser is measured against a fair baseline.
 It scores every link with the shared :func:`flowtrack.costs.link_loglik`, exactly as the
-global optimiser does; the two differ only in how they optimise.
+global optimiser does; the two differ in how they optimise and in their break prior
+(:data:`KM_P_BREAK`).
 
 The algorithm
 -------------
@@ -109,7 +110,7 @@ SPLIT_MAX_DLOG_STRENGTH = 0.7
 KM_P_BREAK = 1e-2
 """The KM baseline's break prior (``LinkModel.p_break``): the best of 1e-4, 1e-3 and 1e-2 on
 ``bench_accuracy``'s cases (IDF1 ``stopgo`` 0.761, 0.769, 0.776; ``free`` 0.939 at 1e-3,
-0.942 at 1e-2; ``dense`` 0.941, 0.945; variants ``km-break-1e-4`` and ``km-break-1e-3``),
+0.942 at 1e-2; ``dense`` 0.941, 0.944; variants ``km-break-1e-4`` and ``km-break-1e-3``),
 checked on ``stopgo`` seeds 4–7 (0.802 at 1e-3, 0.813 at 1e-2; ad hoc) and on NGSIM I-80
 (``benchmarks/bench_ngsim.py``). Each hop is decided once: a cheap break lets the tracker restart a
 vehicle whose track went wrong; the flow trackers, which revise every link, score best with
@@ -177,7 +178,8 @@ class KMTracker:
         Not in the paper (default False): after a first association, estimate every sensor's
         clock offset from its tracks as the flow method does (:mod:`flowtrack.clocks`),
         remove it from the detection times and associate again; the result's times are
-        corrected. For a comparison in which only the optimisation differs.
+        corrected. For a comparison in which only the optimisation (and the break prior,
+        :data:`KM_P_BREAK`) differs.
 
     Attributes
     ----------

@@ -56,13 +56,8 @@ class SimulationConfig:
     trajectories_format: str = "auto"
     """``auto``, ``ngsim``, ``sumo-xml`` or ``sumo-csv``."""
     trajectories_coverage: float = 0.9
-    """Share of the external trajectories' vehicles already recorded at the first sensors and
-    still recorded at the last ones: the sensors span from this quantile of the vehicles'
-    first positions to the ``1 −`` it quantile of their last (0: every recorded position).
-    A recording's extent is its camera's, not the road's: NGSIM I-80's re-extraction spans
-    383–474 m, but half of its vehicles leave it before 459 m and nine in ten before 462 m,
-    so sensors laid to the end would see them vanish a cross-section or two early, which no
-    vehicle on a road does. At 0.9 its sensors span 385–453 m."""
+    """External trajectories: sensors from this quantile of the vehicles' first positions to
+    1 − it of their last, so this share at least is recorded at each end (0: everywhere)."""
     road: Road = field(default_factory=Road)
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     layout: LayoutConfig = field(default_factory=LayoutConfig)
@@ -241,20 +236,34 @@ def _check(cfg: SimulationConfig) -> None:
             raise ConfigError(f"sensing.{name} must be a probability, got {p}")
 
 
+WHOLE_MARGIN_S = 2.0
+"""A vehicle first or last recorded this close to the recording's start or end, s, was cut by
+the recording's time (:func:`_covered_span`); two sampling periods of SUMO's default 1 s."""
+
+
 def _covered_span(trajectories: pd.DataFrame, coverage: float) -> tuple[float, float]:
     """The stretch (m) to lay sensors on for external trajectories: from the ``coverage``
     quantile of the vehicles' first positions to the ``1 − coverage`` quantile of their last
-    (:attr:`SimulationConfig.trajectories_coverage`), in whole metres.
+    (:attr:`SimulationConfig.trajectories_coverage`), in whole metres. So at least that
+    share of the vehicles is recorded at the first sensors, and at least that share at the
+    last ones (at least ``2 · coverage − 1`` at both). Traffic moves towards +x: a
+    vehicle's first position is its smallest ``x_m``.
 
-    Only vehicles recorded whole count, not those within a second of the recording's start
-    or end: the recording's time cut those, not its extent (a simulation's warm-up, the
-    vehicles still on the road when it stops). Where none is whole (a recording shorter than
-    a crossing of its stretch) the sensors span every recorded position, as at 0."""
+    A recording's extent is its camera's, not the road's: NGSIM I-80's re-extraction spans
+    383–474 m, but half of its vehicles leave it before 459 m and nine in ten before 462 m;
+    sensors laid to its end would see them vanish a cross-section or two early, which no
+    vehicle on a road does. At 0.9 its sensors span 385–453 m.
+
+    Only vehicles recorded whole count, not those within :data:`WHOLE_MARGIN_S` of the
+    recording's start or end: the recording's time cut those, not its extent (a
+    simulation's warm-up, the vehicles still on the road when it stops). Where none is whole
+    (a recording shorter than a crossing of its stretch) the sensors span every recorded
+    position, as at 0."""
     t, x = trajectories["t"], trajectories["x_m"]
     ends = trajectories.groupby("vehicle_id").agg(
         min=("x_m", "min"), max=("x_m", "max"), t0=("t", "min"), t1=("t", "max")
     )
-    ends = ends[(ends["t0"] > t.min() + 1.0) & (ends["t1"] < t.max() - 1.0)]
+    ends = ends[(ends["t0"] > t.min() + WHOLE_MARGIN_S) & (ends["t1"] < t.max() - WHOLE_MARGIN_S)]
     if coverage == 0 or ends.empty:
         return float(np.ceil(x.min())), float(np.floor(x.max()))
     x_from = float(np.ceil(ends["min"].quantile(coverage)))
