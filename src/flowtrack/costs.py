@@ -67,7 +67,7 @@ import pandas as pd
 from scipy.special import log_ndtr
 
 from flowtrack.features import EFFECTIVE_LENGTH_M
-from flowtrack.layout import Layout
+from flowtrack.layout import Layout, line_bounds_lane
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -481,7 +481,7 @@ def side_probability(
             side == expected, 1.0 - model.p_side_error - model.p_side_unknown, model.p_side_error
         ),
     )
-    bounding = (line == lane) | (line == lane + 1)
+    bounding = line_bounds_lane(line, lane)
     far = model.p_far_line if p_far is None else p_far
     return p_read * np.where(bounding, 1.0, far)
 
@@ -1054,7 +1054,7 @@ def fit_link_model(
     lane = _track_lane(t, layout.n_lines)
     line, side = t["line"].to_numpy(), t["side"].to_numpy()
     inner = (line > 0) & (line < layout.n_lines - 1)
-    bounding = (line == lane) | (line == lane + 1)
+    bounding = line_bounds_lane(line, lane)
     if inner.sum() >= 20:
         expected = np.where(line <= lane, 1, -1)
         params["p_side_unknown"] = max(float(np.mean(side[inner] == 0)), 1e-3)

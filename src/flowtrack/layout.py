@@ -18,6 +18,13 @@ LINE_TOLERANCE_M = 0.5
 """Sensors closer than this laterally (metres) are on one lane line."""
 
 
+def line_bounds_lane(line, lane) -> np.ndarray:
+    """Whether lane line ``line`` bounds lane ``lane`` (it is line ``lane`` or ``lane + 1``);
+    the arrays broadcast."""
+    line, lane = np.asarray(line), np.asarray(lane)
+    return (line == lane) | (line == lane + 1)
+
+
 def assign_lines(y_m: np.ndarray, tolerance_m: float = LINE_TOLERANCE_M) -> np.ndarray:
     """Lane-line index of each sensor from its lateral position.
 
@@ -125,7 +132,7 @@ class Layout:
         This is the sequence a vehicle keeping to that lane passes, whatever the stagger
         between the two lines.
         """
-        members = np.flatnonzero((self.line == lane) | (self.line == lane + 1))
+        members = np.flatnonzero(line_bounds_lane(self.line, lane))
         order = np.lexsort((self.line[members], self.x_m[members]))
         return members[order]
 

@@ -112,7 +112,7 @@ from flowtrack.graph import (
     track_labels,
     track_scores,
 )
-from flowtrack.layout import Layout
+from flowtrack.layout import Layout, line_bounds_lane
 from flowtrack.predictors import STEADY_SPEED_MPS, TrackPredictor
 from flowtrack.solvers import INTEGRALITY_TOL, Network, SolverError, solve_flow
 from flowtrack.tracks import DETECTION_LEAD_M, SMOOTHING_Q, build_result, track_lanes, track_states
@@ -243,7 +243,7 @@ def corridors(
         near = np.clip(np.searchsorted(x[rows], xs_all), 0, rows.size - 1)
         keep = (xs_all >= px[0] - extend_m) & (xs_all <= px[-1] + extend_m)
         sensor_lane = lane[rows][near]
-        keep &= (line_all == sensor_lane) | (line_all == sensor_lane + 1)
+        keep &= line_bounds_lane(line_all, sensor_lane)
         s = np.flatnonzero(keep)
         xs = xs_all[s]
         tp = np.interp(xs, px, pt)

@@ -18,7 +18,7 @@ A far-line reading may also hold another vehicle's own reading: when the heavy v
 event and a vehicle of the line's own lane overlap at the sensor, it reports one event, with
 the stronger field's strength and side. :func:`swallowed` gives such a report to the own-lane
 vehicle where its field is the likelier stronger one (``bench_errors.py`` had found these
-reports the largest class of lost detections on ``free``: 0.31 of them).
+reports the largest class of lost detections on ``free``: 0.31 of them, at c09b5c6).
 
 A split event's first part is no satellite but its occupancy is only part of the vehicle's:
 :func:`split_occupancy` gives the links into it (:func:`flowtrack.costs.link_loglik`) the
@@ -33,7 +33,7 @@ import pandas as pd
 from flowtrack import costs
 from flowtrack._arrays import ragged_arange, searchsorted_many
 from flowtrack.costs import LinkModel
-from flowtrack.layout import Layout
+from flowtrack.layout import Layout, line_bounds_lane
 
 MAX_SPLIT_GAP_S = 5.0
 """Longest gap between the two parts of a split event considered, s."""
@@ -360,8 +360,8 @@ def swallowed(
     cand = ~own & (host[r] >= 0)
     r, h, dx = r[cand], h[cand], dx[cand]
     b = host[r]
-    far_for_b = (line[r] != lane[b]) & (line[r] != lane[b] + 1)
-    bounds_a = (line[r] == lane[h]) | (line[r] == lane[h] + 1)
+    far_for_b = ~line_bounds_lane(line[r], lane[b])
+    bounds_a = line_bounds_lane(line[r], lane[h])
     t_a = t_on[h] + dx / speed[h]
     inside = (t_a >= t_on[r] - slack) & (t_a <= t_off[r] + slack)
     # A's chain has its own reading at the satellite's sensor: the report is not A's.
