@@ -12,7 +12,7 @@ exits 0. The recording, six lanes (lane changes included) over 1,003 s, goes thr
 ``flowtrack simulate --trajectories`` (:mod:`flowtrack.external`: rear bumpers, assumed
 lengths with ~3 % heavy vehicles, 3.7 m lanes): sensors on the seven lane lines every 15 m
 (default) or 8 m over the 68 m (385–453 m) at whose ends nine in ten of its vehicles are
-recorded (``SimulationConfig.trajectories_coverage``; the recording spans 91 m), the default
+recorded (``SimulationConfig.trajectories_coverage``; the recording spans about 92 m), the default
 faults, and a small sweep of them at 15 m (:data:`CASES`). The sensor faults are drawn by
 the seed (``--seeds``, default 1,2). Methods from ``--methods`` (default ``flow,km``; names
 the solve registry does not know are skipped). Prints every run, the mean per case and

@@ -27,6 +27,8 @@ Usage::
 
     PYTHONPATH=src nice python benchmarks/bench_windows.py            # all (~15 min)
     PYTHONPATH=src nice python benchmarks/bench_windows.py --only hour --jobs 1 2
+    PYTHONPATH=src nice python benchmarks/bench_windows.py --only shift --p-break 1e-4 \
+        -o benchmarks/results/bench_windows_shift_break.json
 """
 
 from __future__ import annotations
@@ -199,18 +201,24 @@ def run_scaling(folder: str, size: float) -> dict:
     }
 
 
-def run_shift(folder: str, n_passes: int) -> dict:
-    """Two grids half a window apart, and one window over everything."""
+def run_shift(folder: str, n_passes: int, p_break: float | None = None) -> dict:
+    """Two grids half a window apart, and one window over everything; ``p_break`` another
+    break prior than the flow's (``LinkModel.p_break``)."""
     from flowtrack import io
+    from flowtrack.costs import LinkModel
     from flowtrack.windows import WINDOW_S, WindowedFlowTracker, assignment_changes
 
     sensors = io.read_sensors(Path(folder) / "sensors.csv")
     detections = io.read_detections(Path(folder) / "detections.csv", sensors)
     t = detections["t_on"].to_numpy()
-    base = WindowedFlowTracker(n_passes=n_passes).fit(detections, sensors)
-    shifted = WindowedFlowTracker(n_passes=n_passes, origin_s=float(t.min()) + WINDOW_S / 2)
+    model = LinkModel() if p_break is None else LinkModel(p_break=p_break)
+    base = WindowedFlowTracker(model=model, n_passes=n_passes).fit(detections, sensors)
+    shifted = WindowedFlowTracker(
+        model=model, n_passes=n_passes, origin_s=float(t.min()) + WINDOW_S / 2
+    )
     shifted.fit(detections, sensors)
-    whole = WindowedFlowTracker(n_passes=n_passes, window_s=1e7).fit(detections, sensors)
+    whole = WindowedFlowTracker(model=model, n_passes=n_passes, window_s=1e7)
+    whole.fit(detections, sensors)
 
     def changed(a, b):
         return assignment_changes(a.labels_, b.labels_, t, a.satellite_, b.satellite_)
@@ -218,6 +226,7 @@ def run_shift(folder: str, n_passes: int) -> dict:
     return {
         "case": Path(folder).name,
         "n_passes": n_passes,
+        "p_break": model.p_break,
         "detections": len(detections),
         "windows": len(base.windows_),
         "shift_changed": changed(base, shifted),
@@ -243,6 +252,9 @@ def main(argv=None) -> int:
     parser.add_argument("--jobs", type=int, nargs="*", default=[1, 2])
     parser.add_argument("--big", action="store_true", help="also the 1.0 M-detection case")
     parser.add_argument("--repeat", type=int, default=2, help="end-to-end runs per setting")
+    parser.add_argument(
+        "--p-break", type=float, help="the grid shift with this break prior (LinkModel.p_break)"
+    )
     parser.add_argument("--one", nargs="+", help=argparse.SUPPRESS)
     parser.add_argument("-o", "--output", type=Path, default=RESULTS_DIR / "bench_windows.json")
     args = parser.parse_args(argv)
@@ -255,7 +267,7 @@ def main(argv=None) -> int:
         elif kind == "scaling":
             row = run_scaling(rest[0], float(rest[1]))
         else:
-            row = run_shift(rest[0], int(rest[1]))
+            row = run_shift(rest[0], int(rest[1]), None if rest[2] == "-" else float(rest[2]))
         print(json.dumps(row))
         return 0
 
@@ -326,7 +338,8 @@ def main(argv=None) -> int:
     if "shift" in args.only:
         rows = []
         for n_passes in (1, 3):
-            row = _child("shift", ensure_case(args.data, "stopgo-10min"), n_passes)
+            p_break = "-" if args.p_break is None else args.p_break
+            row = _child("shift", ensure_case(args.data, "stopgo-10min"), n_passes, p_break)
             rows.append(row)
             print(
                 f"grid shift on {row['case']} ({row['detections']} det, {row['windows']} "

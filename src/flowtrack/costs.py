@@ -140,9 +140,10 @@ class LinkModel:
         ``flow-break-1e-2``; ``free`` and ``dense`` alike at 1e-4, 0.993 and 0.990 at
         1e-2) but tie the windows' decisions together: at 1e-4 moving the grid by half a
         window changes 1.10 % of the assignments on ``bench_windows``' 10-min ``stopgo``
-        case against 0.83 % (ad hoc), and 0.54 % with one pass in ``tests/test_windows.py``,
-        past the 0.5 % it holds. The KM baseline prices breaks at its own best,
-        :data:`flowtrack.km.KM_P_BREAK`.
+        case against 0.83 %, 0.37 % against 0.12 % with one pass
+        (``bench_windows_shift_break.json``), and with one pass ``tests/test_windows.py``'s
+        case goes past the 0.5 % it holds (0.54 %, at commit 0dc874e). The KM baseline
+        prices breaks at its own best, :data:`flowtrack.km.KM_P_BREAK`.
     p_split : float
         Probability that a detection is followed at the same sensor by a second event of the
         same vehicle (a long vehicle whose field dips between axles). Default 0.03 (5–15 %

@@ -111,10 +111,11 @@ KM_P_BREAK = 1e-2
 """The KM baseline's break prior (``LinkModel.p_break``): the best of 1e-4, 1e-3 and 1e-2 on
 ``bench_accuracy``'s cases (IDF1 ``stopgo`` 0.761, 0.769, 0.776; ``free`` 0.939 at 1e-3,
 0.942 at 1e-2; ``dense`` 0.941, 0.944; variants ``km-break-1e-4`` and ``km-break-1e-3``),
-checked on ``stopgo`` seeds 4–7 (0.802 at 1e-3, 0.813 at 1e-2; ad hoc) and on NGSIM I-80
-(``benchmarks/bench_ngsim.py``). Each hop is decided once: a cheap break lets the tracker restart a
-vehicle whose track went wrong; the flow trackers, which revise every link, score best with
-dearer ones (:class:`flowtrack.costs.LinkModel` ``p_break``)."""
+checked on seeds 4–7 (``stopgo`` 0.802 at 1e-3, 0.813 at 1e-2;
+``bench_accuracy_heldout.json``) and on NGSIM I-80 (``bench_ngsim_breaks.json``). Each hop
+is decided once: a cheap break lets the tracker restart a vehicle whose track went wrong;
+the flow trackers, which revise every link, score best with dearer ones
+(:class:`flowtrack.costs.LinkModel` ``p_break``)."""
 
 DEFAULT_MODEL = LinkModel(p_break=KM_P_BREAK)
 """The link model's defaults with the KM baseline's :data:`KM_P_BREAK` (a frozen

@@ -250,7 +250,7 @@ def _covered_span(trajectories: pd.DataFrame, coverage: float) -> tuple[float, f
     vehicle's first position is its smallest ``x_m``.
 
     A recording's extent is its camera's, not the road's: NGSIM I-80's re-extraction spans
-    383–474 m, but half of its vehicles leave it before 459 m and nine in ten before 462 m;
+    383–475 m, but half of its vehicles leave it before 459 m and nine in ten before 462 m;
     sensors laid to its end would see them vanish a cross-section or two early, which no
     vehicle on a road does. At 0.9 its sensors span 385–453 m.
 
