@@ -172,14 +172,11 @@ def test_deterministic(scene):
     assert np.array_equal(*runs)
 
 
-@pytest.mark.parametrize("n_passes, bound", [(1, 0.005), (3, 0.05)])
-def test_grid_shift_changes_few_assignments_on_stopgo(stopgo, n_passes, bound):
-    # One pass: the windows themselves meet the 0.5 % (0.24 % here). Three passes
-    # (the default re-weighting, with clock offsets estimated per window between passes) do
-    # not yet: 2.9 % here. Its passes do not converge (about a tenth of the detections
-    # change track from pass to pass on this case, without windows) and each window
-    # estimates the clocks from its own minute, so where the windows cut the iteration
-    # moves the result, whatever the look-ahead.
+@pytest.mark.parametrize("n_passes, to_global", [(1, 0.005), (3, 0.01)])
+def test_grid_shift_changes_few_assignments_on_stopgo(stopgo, n_passes, to_global):
+    # The 0.5 %, with one sweep (0.22 % here) and with the default three (0.38 %;
+    # 1.10 % when the passes ran inside each window, re-costed from the window's own tracks).
+    # Against one window over everything: 0.26 % and 0.52 % (1.11 % before).
     sensors, detections, _ = stopgo
     t = detections["t_on"].to_numpy()
     base = WindowedFlowTracker(n_passes=n_passes).fit(detections, sensors)
@@ -189,12 +186,16 @@ def test_grid_shift_changes_few_assignments_on_stopgo(stopgo, n_passes, bound):
     changed = assignment_changes(
         base.labels_, shifted.labels_, t, base.satellite_, shifted.satellite_
     )
-    assert changed < bound
+    assert changed < 0.005
     # And both stay close to the single global optimum.
     glob = FlowTracker(n_passes=n_passes).fit(detections, sensors)
     assert (
-        assignment_changes(base.labels_, glob.labels_, t, base.satellite_, glob.satellite_) < bound
+        assignment_changes(base.labels_, glob.labels_, t, base.satellite_, glob.satellite_)
+        < to_global
     )
+    # One sweep on the true times for the clocks, then the re-weighting's sweeps.
+    assert base.sweeps_["kind"].tolist() == ["clocks", "detections"] + ["tracks"] * (n_passes - 1)
+    assert base.windows_["passes"].eq(n_passes).all()
 
 
 def test_assignment_changes_counts_where_tracks_differ():

@@ -17,7 +17,8 @@ tracks themselves. The final flow is then no longer the last graph's optimum;
 Clocks: before the passes, one pass on the raw times gives tracks from which each sensor's
 clock offset is estimated (:mod:`flowtrack.clocks`); the passes run on corrected times.
 :func:`solve_passes` is that loop on its own, for a caller that solves windows
-(:mod:`flowtrack.windows`).
+(:mod:`flowtrack.windows`, which solves each window once per sweep, costed from a predictor
+made from the previous sweep's tracks).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from flowtrack.features import detection_features
 from flowtrack.graph import (
     DetectionPrior,
     FlowGraph,
+    LinkPredictor,
     build_graph_links,
     detection_null_density,
     track_labels,
@@ -45,8 +47,9 @@ from flowtrack.predictors import TrackPredictor
 from flowtrack.solvers import FlowSolution, solve_flow
 
 
-def _changed(old: np.ndarray | None, new: np.ndarray) -> int:
-    """Detections whose track differs, comparing tracks by their members, not their numbers."""
+def track_changes(old: np.ndarray | None, new: np.ndarray) -> int:
+    """Detections whose track differs between two labellings (all of them if ``old`` is
+    None), comparing tracks by their members, not their numbers."""
     if old is None:
         return int(new.size)
 
@@ -120,6 +123,8 @@ def solve_passes(
     carried: np.ndarray | None = None,
     context: Context | None = None,
     exchanges: bool = True,
+    predictor: LinkPredictor | None = None,
+    finish: bool = True,
 ) -> Passes:
     """The iterative re-weighting over one set of detections, then the satellites.
 
@@ -137,8 +142,15 @@ def solve_passes(
     exchanges : bool
         After the last pass, make the tail exchanges between tracks that their own
         predictions prefer (:func:`flowtrack.exchanges.exchange_tails`); only where a pass
-        was re-costed from tracks (``n_passes > 1``). Their time counts in the last pass's
-        ``build_s``, their number in its ``exchanges``.
+        was re-costed from tracks (``n_passes > 1``, or ``predictor`` given). Their time
+        counts in the last pass's ``build_s``, their number in its ``exchanges``.
+    predictor : LinkPredictor, optional
+        What the first pass is costed from, over the context's rows (e.g. :class:`Rows` of a
+        :class:`flowtrack.predictors.TrackPredictor` made from an earlier solution); the bare
+        detections (:class:`flowtrack.graph.DetectionPrior`) if omitted.
+    finish : bool
+        After the last pass, the tail exchanges and the satellites. False: the chains
+        alone, for a solution that only serves to cost a later one (no satellites).
     """
     n = len(features)
     carried = np.zeros(0, dtype=np.int64) if carried is None else np.asarray(carried)
@@ -146,7 +158,11 @@ def solve_passes(
         context = Context(features, np.arange(n), np.full(n, -1), np.zeros(0, int), 0, None)
     nodes, around = context.nodes, context.features
     prior = DetectionPrior(around, layout, model, context.speed_mps)
-    predictor, chain, labels, rows, candidates, reuse = prior, None, None, [], None, None
+    chain, labels, rows, candidates, reuse = None, None, [], None, None
+    if predictor is None:
+        predictor = prior
+    else:
+        candidates = satellites.candidates(model, around, layout, predictor)
     split = satellites.split_occupancy(model, features)
     n_passes = max(int(n_passes), 1)
     for k in range(n_passes):
@@ -158,7 +174,7 @@ def solve_passes(
             model,
             max_skip=max_skip,
             window=window,
-            predictor=_Nodes(predictor, nodes),
+            predictor=Rows(predictor, nodes),
             features=features,
             carried=carried,
             log_null=log_null,
@@ -169,7 +185,7 @@ def solve_passes(
         solution = solve_flow(graph, solver)
         solved = time.perf_counter()
         new = track_labels(graph, solution.flow)
-        changed = _changed(chain, new)
+        changed = track_changes(chain, new)
         rows.append(
             {
                 "objective": solution.objective,
@@ -184,14 +200,18 @@ def solve_passes(
         identity, fresh, labels = _identities(chain, carried, context)
         if changed == 0 or k == n_passes - 1:
             break
-        costed_from_tracks = isinstance(predictor, TrackPredictor)
+        costed_from_tracks = not isinstance(predictor, DetectionPrior)
         predictor = _track_predictor(around, layout, model, labels, prior, predictor)
         # The next graph takes over the links of sources whose predictions did not change.
         reuse = (links, predictor.same_as_previous[nodes]) if costed_from_tracks else None
         # The next pass's null densities read the same features and predictor.
         candidates = satellites.candidates(model, around, layout, predictor)
+    if not finish:
+        nothing = np.zeros(nodes.size, dtype=bool)
+        chain = labels[nodes]
+        return Passes(graph, solution, chain, chain, nothing, int(fresh.size), pd.DataFrame(rows))
     # The last graph was costed from tracks: its exchanges can be judged the same way.
-    if exchanges and isinstance(predictor, TrackPredictor):
+    if exchanges and not isinstance(predictor, DetectionPrior):
         start = time.perf_counter()
         flow, made = exchange_tails(
             graph, solution.flow, around, nodes, labels, layout, model, prior.speed_mps,
@@ -248,13 +268,13 @@ def _identities(chain, carried, context):
     return identity, fresh, labels
 
 
-class _Nodes:
-    """A :class:`flowtrack.graph.LinkPredictor` over the nodes: node ``i`` is row
-    ``nodes[i]`` of the predictor's detections."""
+class Rows:
+    """A :class:`flowtrack.graph.LinkPredictor` over some of another one's detections:
+    detection ``i`` is row ``rows[i]`` of ``predictor``'s."""
 
-    def __init__(self, predictor, nodes: np.ndarray):
-        self.predictor, self.nodes = predictor, nodes
-        self.speed_mps = predictor.speed_mps[nodes]
+    def __init__(self, predictor: LinkPredictor, rows: np.ndarray):
+        self.predictor, self.nodes = predictor, np.asarray(rows)
+        self.speed_mps = predictor.speed_mps[self.nodes]
 
     def travel(self, source, dx_m):
         return self.predictor.travel(self.nodes[source], dx_m)

@@ -2,19 +2,35 @@ r"""Sliding time windows: the global tracker on recordings of any length.
 
 One min-cost circulation over an hour of a road (a million detections) needs gigabytes and
 grows superlinearly; a window of a minute is solved in tens of milliseconds. The windowed
-tracker solves windows in time order, each with the whole of
-:func:`flowtrack.flow.solve_passes` (the passes of the re-weighting, satellites), and keeps
-what one decides as the next one's starting point.
+tracker solves windows in time order, each once with :func:`flowtrack.flow.solve_passes`,
+and keeps what one decides as the next one's starting point. That is a *sweep* over the
+grid; the tracker makes several.
+
+Sweeps. The passes of :class:`flowtrack.flow.FlowTracker` are sweeps here: the first
+costs every window's links from the bare detections. Each further sweep costs them from
+the previous sweep's tracks over *all* the data: one
+:class:`flowtrack.predictors.TrackPredictor`, whose state at a detection does not depend on
+where the windows fall, except through the previous sweep's labels. The last sweep ends
+every window with the tail exchanges and the satellites; the others keep only the chains.
+A first version ran the passes inside each window instead, each re-costed from that
+window's own previous pass. There, a window's end cut the tracks every pass read, and the
+passes moved the result with the grid: 0.83 % of the assignments on the 10 min ``stopgo``
+case against 0.12 % with one pass. With sweeps it is 0.29 %, and one window of the 10-min
+case is 0.44 % away from the single global optimum, against 0.90 % before (ad hoc runs of
+``benchmarks/bench_windows.py``'s shift experiment; its JSON holds the release's figures).
+IDF1 is unchanged within noise: on ``stopgo``, 0.817 against 0.822 on seeds 1–3 and 0.857
+against 0.854 on seeds 4–7; ``free`` and ``dense`` are the same to 1e-4. The time is about
+the same (the hour's default run, back to back: 104.9 s against 102.9 s): no window reuses
+the links of an earlier pass, but no window builds two track predictors either.
 
 Clocks. A sensor's clock offset belongs to the sensor, not to a window: it changes only at
 the sensor's NTP polls, minutes apart; estimated per window from a minute of tracks it is
-noisy, and it moves with the grid. So the windows are swept twice, as
-:class:`flowtrack.flow.FlowTracker` passes: once with one pass and true times, from whose
+noisy, and it moves with the grid. So a first sweep runs on the true times, from whose
 tracks every sensor's offset is estimated over all the data, followed in time where it moves
-(:func:`flowtrack.clocks.estimate_offsets`), then with the default passes on corrected
-times. Measured before and after the change: the grid shift on the 10 min ``stopgo`` case
-went from 2.7 % to 0.8 % of the assignments, in about the same time (the windowed fit, 25.8 s
-and 25.7 s; ``benchmarks/bench_windows.py``); IDF1 on ``stopgo`` from 0.798 to 0.804, on
+(:func:`flowtrack.clocks.estimate_offsets`); the sweeps above run on corrected times.
+Measured when this was introduced: the grid shift on the 10 min ``stopgo`` case went from
+2.7 % to 0.8 % of the assignments, in about the same time (the windowed fit, 25.8 s and
+25.7 s; ``benchmarks/bench_windows.py``); IDF1 on ``stopgo`` from 0.798 to 0.804, on
 ``dense`` from 0.986 to 0.984 (``benchmarks/bench_accuracy.py``).
 
 Windows
@@ -51,7 +67,8 @@ that stopped traffic is never cut by the windows themselves. Carried tracks keep
 identity; new tracks get new ones.
 
 Neighbours. What a window's scores read reaches beyond its nodes
-(:class:`flowtrack.flow.Context`): a carried track's state comes from its last
+(:class:`flowtrack.flow.Context`): where a window predicts from its own tracks (the tail
+exchanges and the satellites of the last sweep), a carried track's state comes from its last
 :data:`HISTORY` committed chain detections; the null densities and the satellites of a
 detection involve hosts up to :func:`flowtrack.satellites.reach_s` away in time (over a
 minute for a stopped truck's far-line reading), so the decided detections before the window
@@ -66,10 +83,12 @@ Consequences. A window covering all the data is :class:`flowtrack.flow.FlowTrack
 label for label (tested). The speed prior (:func:`flowtrack.features.local_speed`) is taken
 once over all the data, so a detection's links are priced alike in every window and on
 every grid. How much moving the grid changes is measured by
-``benchmarks/bench_windows.py``: with one pass the windows stay within the issue's 0.5 %
-on stop-and-go; the default three passes do not converge (on the benchmark's hour no
-window's labels stop changing before the last pass), and there the grid moves about 0.8 %
-of the assignments.
+``benchmarks/bench_windows.py`` (the 10 min ``stopgo`` case) and held by
+``tests/test_windows.py`` (a 5 min one): the issue's 0.5 %, with one sweep and with the
+default three. The sweeps do not converge: on the test's case 16 % and then 12 % of the
+detections change track from one sweep to the next (``sweeps_``), so a fourth sweep would
+change the result again (it does not raise IDF1 on ``stopgo``: 0.817 with four sweeps
+on seeds 1–3, an ad hoc run).
 
 Parallel windows. With ``n_jobs = 2`` a forked worker solves the second half of the grid
 speculatively, starting with nothing carried, while this process solves the first half. The
@@ -77,7 +96,8 @@ second half is then solved again in order from the true state until the *open st
 heads, their recent chains, the detections left open, and the partition of the chain
 detections decided within the satellites' reach — equals the worker's at the same commit
 time; from there on every later window's input, hence its decision, is the same, and the
-worker's labels are taken over with their identities mapped. The result is identical to the
+worker's labels are taken over with their identities mapped. Every sweep is run so; the
+worker inherits the sweep's track predictor with the problem. The result is identical to the
 sequential run's (tested).
 """
 
@@ -86,7 +106,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -94,10 +114,10 @@ import pandas as pd
 from flowtrack import clocks, costs, satellites
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features, local_speed
-from flowtrack.flow import Context, solve_passes
+from flowtrack.flow import Context, Rows, solve_passes, track_changes
 from flowtrack.graph import sensor_pairs
 from flowtrack.layout import Layout
-from flowtrack.predictors import STEADY_SPEED_MPS
+from flowtrack.predictors import STEADY_SPEED_MPS, TrackPredictor
 
 WINDOW_S = 60.0
 """Default window length, s."""
@@ -218,7 +238,8 @@ class _Problem:
     model: LinkModel
     solver: str | None
     max_skip: int
-    n_passes: int
+    predictor: TrackPredictor | None  # what the links are costed from; None: bare detections
+    finish: bool  # whether the windows end with the tail exchanges and the satellites
     exchanges: bool
     speed: np.ndarray  # local speed of every detection, m/s
     t: np.ndarray  # t_on of every detection, s
@@ -279,14 +300,12 @@ LOOKAHEAD_QUANTILE = 0.99
 """Quantile of the queued carried tracks' silences a window looks ahead of its commit time."""
 
 HISTORY = 8
-"""Committed chain detections of a carried track from which its state is predicted: enough
+"""Committed chain detections of a carried track from which a window predicts its state: enough
 for the Kalman speed to forget its prior, the occupancy mean, the last strength on each line
 and the lane filter (:class:`flowtrack.predictors.TrackPredictor`)."""
 
 
-def _problem(
-    features, layout, model, solver, max_skip, n_passes, window_s, overlap_s, origin_s, exchanges
-):
+def _problem(features, layout, model, solver, max_skip, window_s, overlap_s, origin_s, exchanges):
     t = features["t_on"].to_numpy(dtype=float)
     by_time = np.argsort(t, kind="stable")
     sensor = features["sensor"].to_numpy()
@@ -307,7 +326,8 @@ def _problem(
         model=model,
         solver=solver,
         max_skip=max_skip,
-        n_passes=n_passes,
+        predictor=None,
+        finish=True,
         exchanges=exchanges,
         speed=speed,
         t=t,
@@ -399,10 +419,12 @@ def _solve_window(p: _Problem, state: _State, k: int) -> dict:
         solver=p.solver,
         max_skip=p.max_skip,
         window=(p.span[0], end),
-        n_passes=p.n_passes,
+        n_passes=1,
         carried=carried,
         context=context,
         exchanges=p.exchanges,
+        predictor=None if p.predictor is None else Rows(p.predictor, around),
+        finish=p.finish,
     )
     _commit(p, state, rows, found, float(w["commit"]), k)
     record.update(
@@ -617,11 +639,13 @@ class WindowedFlowTracker:
     max_skip : int
         Most sensors of a lane's sequence a link may skip (missed detections). Default 3.
     n_passes : int
-        Solves per window at most: the iterative re-weighting of
-        :class:`flowtrack.flow.FlowTracker`. Default 3.
+        Sweeps over the windows on corrected times (the iterative re-weighting of
+        :class:`flowtrack.flow.FlowTracker`): the first costed from the bare detections,
+        each further one from the previous sweep's tracks. Default 3; 1 turns
+        re-weighting off.
     exchanges : bool
-        After each window's last pass, the tail exchanges of
-        :class:`flowtrack.flow.FlowTracker`. Default True.
+        In the last sweep, after each window's solve, the tail exchanges of
+        :class:`flowtrack.flow.FlowTracker` (only when ``n_passes > 1``). Default True.
     calibrate_clocks : bool
         Before the windows, sweep them once without re-weighting, estimate every sensor's
         clock offset from all those tracks (:mod:`flowtrack.clocks`) and remove it from the
@@ -655,10 +679,17 @@ class WindowedFlowTracker:
     detection_offsets_ : float array (n_detections,)
         The clock offset removed from each detection's times, s.
     windows_ : DataFrame
-        One row per window: ``window``, ``start``, ``end``, ``commit`` (s), ``free``
-        (detections not committed before it), ``carried`` (heads it received), ``edges``,
-        ``tracks``, ``passes``, ``build_s`` and ``solve_s`` (wall time, s), ``process`` (0
-        this one, 1 the worker whose decisions were taken over when ``n_jobs = 2``).
+        One row per window, from the last sweep: ``window``, ``start``, ``end``, ``commit``
+        (s), ``free`` (detections not committed before it), ``carried`` (heads it
+        received), ``edges``, ``tracks``, ``process`` (0 this one, 1 the worker whose
+        decisions were taken over when ``n_jobs = 2``); ``passes`` (sweeps that solved it),
+        ``build_s`` and ``solve_s`` (wall time, s) over the sweeps on corrected times.
+    sweeps_ : DataFrame
+        One row per sweep: ``sweep``, ``kind`` (``clocks``: on the true times, costed from
+        the detections; ``detections``; ``tracks``: costed from the previous sweep's
+        tracks), ``changed`` (detections whose track differs from the previous sweep's;
+        all of them for the first), ``build_s`` and ``solve_s`` (summed over windows) and
+        ``wall_s`` (s).
     result_ : Result
         :func:`flowtrack.tracks.build_result` of the labels.
     timings_ : dict
@@ -721,27 +752,42 @@ class WindowedFlowTracker:
         grid = (self.window_s, self.overlap_s, self.origin_s)
         featured = time.perf_counter()
         self.detection_offsets_ = np.zeros(len(raw))
-        sweeps = []
-        if self.calibrate_clocks and len(raw):
-            first = _problem(raw, layout, *settings, 1, *grid, False)
-            progress = _halves(self.progress, 0)
-            state, records = _run(first, int(self.n_jobs), progress)
-            sweeps.append(records)
+        chain = None
+        calibrate = bool(self.calibrate_clocks and len(raw))
+        n_sweeps = max(int(self.n_passes), 1) + calibrate
+        sweeps, summary = [], []
+        if calibrate:
+            first = _problem(raw, layout, *settings, *grid, False)
+            state = self._sweep(first, "clocks", sweeps, summary, n_sweeps, None)
+            chain = state.chain_labels()
             self.detection_offsets_ = clocks.estimate_offsets(
                 raw, state.chain_labels(), layout.n_sensors, self.clock_memory
             )
         self.clock_offsets_ = clocks.sensor_offsets(raw, self.detection_offsets_, layout.n_sensors)
         self.features_ = clocks.corrected_features(raw, self.detection_offsets_)
-        p = _problem(
-            self.features_, layout, *settings, int(self.n_passes), *grid, bool(self.exchanges)
-        )
-        progress = _halves(self.progress, 1) if sweeps else self.progress
-        state, records = _run(p, int(self.n_jobs), progress)
-        sweeps.append(records)
+        base = _problem(self.features_, layout, *settings, *grid, bool(self.exchanges))
+        predictor = None
+        while len(sweeps) < n_sweeps:
+            last = len(sweeps) == n_sweeps - 1
+            p = replace(base, predictor=predictor, finish=last)
+            kind = "detections" if predictor is None else "tracks"
+            state = self._sweep(p, kind, sweeps, summary, n_sweeps, chain)
+            chain = state.chain_labels()
+            if not last:
+                predictor = TrackPredictor(
+                    self.features_, layout, model, chain, speed_mps=base.speed, previous=predictor
+                )
         decided = time.perf_counter()
         self.labels_, self.satellite_ = state.labels, state.satellite
         self.n_tracks_ = int(np.unique(state.labels[state.labels >= 0]).size)
-        self.windows_ = pd.DataFrame(records)
+        self.sweeps_ = pd.DataFrame(summary)
+        # A window's row: its last sweep's, with the times of every re-weighting sweep.
+        every = pd.DataFrame([r for records in sweeps[calibrate:] for r in records])
+        self.windows_ = pd.DataFrame(sweeps[-1])
+        if len(every):
+            per_window = every.groupby("window")
+            for column in ("build_s", "solve_s", "passes"):
+                self.windows_[column] = per_window[column].sum().to_numpy()
         self.result_ = build_result(
             detections, self.features_, state.labels, layout.n_lanes, satellite=state.satellite
         )
@@ -757,13 +803,32 @@ class WindowedFlowTracker:
         }
         return self
 
+    def _sweep(self, p: _Problem, kind: str, sweeps: list, summary: list, n_sweeps, previous):
+        """Decide every window of ``p`` once; record its windows and the sweep's row."""
+        start = time.perf_counter()
+        progress = _share(self.progress, len(sweeps), n_sweeps)
+        state, records = _run(p, int(self.n_jobs), progress)
+        sweeps.append(records)
+        solved = pd.DataFrame(records)
+        summary.append(
+            {
+                "sweep": len(summary),
+                "kind": kind,
+                "changed": track_changes(previous, state.chain_labels()),
+                "build_s": float(solved["build_s"].sum()) if len(solved) else 0.0,
+                "solve_s": float(solved["solve_s"].sum()) if len(solved) else 0.0,
+                "wall_s": time.perf_counter() - start,
+            }
+        )
+        return state
+
     def fit_predict(self, detections: pd.DataFrame, layout: Layout | pd.DataFrame) -> np.ndarray:
         """:meth:`fit`, then return ``labels_``."""
         return self.fit(detections, layout).labels_
 
 
-def _halves(progress, half: int):
-    """``progress`` for one of two sweeps over the grid, each counted as half the work."""
+def _share(progress, sweep: int, n_sweeps: int):
+    """``progress`` for one of ``n_sweeps`` sweeps over the grid, each an equal share."""
     if progress is None:
         return None
-    return lambda done, total: progress(half * total + done, 2 * total)
+    return lambda done, total: progress(sweep * total + done, n_sweeps * total)
