@@ -135,14 +135,15 @@ class LinkModel:
     p_break : float
         Probability that a track starts or ends away from the road's ends and the window's
         edges (a vehicle lost for longer than the skip limit). Default 1e-3 for the flow
-        trackers. Dearer breaks score higher on ``stopgo`` (IDF1 0.830 at 1e-4, 0.822 at
+        trackers. Dearer breaks score higher on ``stopgo`` (IDF1 0.823 at 1e-4, 0.817 at
         1e-3, 0.780 at 1e-2 on ``bench_accuracy``'s cases, variants ``flow-break-1e-4`` and
-        ``flow-break-1e-2``; ``free`` and ``dense`` alike at 1e-4, 0.993 and 0.990 at
-        1e-2) but tie the windows' decisions together: at 1e-4 moving the grid by half a
-        window changes 1.10 % of the assignments on ``bench_windows``' 10-min ``stopgo``
-        case against 0.83 %, 0.37 % against 0.12 % with one pass
-        (``bench_windows_shift_break.json``), and with one pass ``tests/test_windows.py``'s
-        case goes past the 0.5 % it holds (0.54 %, at commit 0dc874e). The KM baseline
+        ``flow-break-1e-2``; 0.866 against 0.857 on seeds 4–7; ``free`` and ``dense``
+        alike at 1e-4, 0.993 and 0.990 at 1e-2) but tie the windows' decisions together: at
+        1e-4 moving the grid by half a window changes 0.75 % of the assignments on
+        ``bench_windows``' 10-min ``stopgo`` case against 0.29 %, 0.37 % against 0.12 % with
+        one sweep (``bench_windows_shift_break.json``), and with one sweep
+        ``tests/test_windows.py``'s case goes past the 0.5 % it holds (0.54 %, at commit
+        0dc874e). The KM baseline
         prices breaks at its own best, :data:`flowtrack.km.KM_P_BREAK`.
     p_split : float
         Probability that a detection is followed at the same sensor by a second event of the

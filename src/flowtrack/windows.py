@@ -15,13 +15,14 @@ every window with the tail exchanges and the satellites; the others keep only th
 A first version ran the passes inside each window instead, each re-costed from that
 window's own previous pass. There, a window's end cut the tracks every pass read, and the
 passes moved the result with the grid: 0.83 % of the assignments on the 10 min ``stopgo``
-case against 0.12 % with one pass. With sweeps it is 0.29 %, and one window of the 10-min
-case is 0.44 % away from the single global optimum, against 0.90 % before (ad hoc runs of
-``benchmarks/bench_windows.py``'s shift experiment; its JSON holds the release's figures).
-IDF1 is unchanged within noise: on ``stopgo``, 0.817 against 0.822 on seeds 1–3 and 0.857
-against 0.854 on seeds 4–7; ``free`` and ``dense`` are the same to 1e-4. The time is about
-the same (the hour's default run, back to back: 104.9 s against 102.9 s): no window reuses
-the links of an earlier pass, but no window builds two track predictors either.
+case against 0.12 % with one pass. With sweeps it is 0.29 %, and a windowed run of the
+10-min case is 0.44 % away from one window over everything, against 0.90 % before
+(``benchmarks/bench_windows.py``, ``bench_windows.json``). IDF1 is unchanged within noise
+(``benchmarks/bench_accuracy.py``): on ``stopgo``, 0.817 against 0.822 on seeds 1–3 and
+0.857 against 0.854 on seeds 4–7 (``bench_accuracy_heldout.json``); ``free`` and ``dense``
+are the same to 1e-4. The time is about the same (the hour's default run, back to back in
+an ad hoc pair of runs: 104.9 s against 102.9 s): no window reuses the links of an earlier
+pass, but no window builds two track predictors either.
 
 Clocks. A sensor's clock offset belongs to the sensor, not to a window: it changes only at
 the sensor's NTP polls, minutes apart; estimated per window from a minute of tracks it is
