@@ -8,8 +8,10 @@ from conftest import make_scene
 
 from flowtrack.costs import LinkModel, travel_time_bounds
 from flowtrack.features import detection_features
-from flowtrack.flow import FlowTracker
+from flowtrack.flow import FlowTracker, Rows, solve_passes
 from flowtrack.layout import Layout
+from flowtrack.predictors import TrackPredictor
+from flowtrack.simulate import simulate
 
 
 def _purity(labels: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
@@ -141,3 +143,24 @@ def test_a_build_that_reuses_unchanged_links_gives_the_same_graph():
     for name in ("tail", "head", "capacity", "cost", "cost_int", "kind", "n_missed"):
         np.testing.assert_array_equal(getattr(reused, name), getattr(fresh, name))
     np.testing.assert_array_equal(reused.target_lane, fresh.target_lane)
+
+
+def test_a_given_first_predictor_is_a_later_pass():
+    # What the windows' sweeps rely on: one pass costed from a predictor made from a first
+    # solution's chains is the second pass of the re-weighting.
+    sim = simulate(scenario="stopgo", duration_s=120.0, road={"length_m": 300.0}, seed=2)
+    layout = Layout.from_frame(sim.sensors)
+    model = LinkModel()
+    features = detection_features(sim.detections, layout, model.effective_length_m)
+    first = solve_passes(features, layout, model, n_passes=1, finish=False)
+    assert not first.satellite.any() and np.array_equal(first.labels, first.chain)
+    assert (first.passes["exchanges"] == 0).all()
+    two = solve_passes(features, layout, model, n_passes=2, finish=False)
+    assert len(two.passes) == 2 and two.passes["changed"].iloc[1] > 0  # pass 2 did something
+    predictor = TrackPredictor(features, layout, model, first.chain)
+    given = solve_passes(
+        features, layout, model, n_passes=1, predictor=Rows(predictor, np.arange(len(features)))
+    )
+    again = solve_passes(features, layout, model, n_passes=2)
+    assert np.array_equal(given.labels, again.labels)
+    assert np.array_equal(given.satellite, again.satellite)

@@ -235,6 +235,18 @@ def test_two_processes_give_the_sequential_result():
     assert np.array_equal(one.labels_, two.labels_)
     assert one.windows_["window"].tolist() == two.windows_["window"].tolist()
     assert two.windows_["process"].sum() > 0  # the worker's decisions were taken over
+    timing = ["build_s", "solve_s", "process"]
+    pd.testing.assert_frame_equal(
+        one.windows_.drop(columns=timing), two.windows_.drop(columns=timing)
+    )
+    assert two.sweeps_["kind"].tolist() == ["clocks", "detections", "tracks", "tracks"]
+    assert one.sweeps_["changed"].tolist() == two.sweeps_["changed"].tolist()
+    # The build time counts every window of every sweep and the sweeps' predictors.
+    assert two.timings_["build"] == pytest.approx(
+        two.sweeps_["build_s"].sum() + two.sweeps_["predictor_s"].sum()
+    )
+    corrected = two.sweeps_["kind"] != "clocks"
+    assert two.windows_["build_s"].sum() == pytest.approx(two.sweeps_["build_s"][corrected].sum())
 
 
 def test_two_processes_on_stopgo(stopgo):

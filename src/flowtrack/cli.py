@@ -404,7 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--no-exchanges",
         action="store_true",
-        help="flow: skip the tail exchanges between tracks after the last pass "
+        help="flow: skip the tail exchanges between tracks in the last sweep "
         "(flowtrack.exchanges): 10-18 %% faster on the benchmark hour, less accurate beside "
         "side-by-side traffic",
     )

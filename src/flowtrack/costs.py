@@ -141,7 +141,8 @@ class LinkModel:
         alike at 1e-4, 0.993 and 0.990 at 1e-2) but tie the windows' decisions together: at
         1e-4 moving the grid by half a window changes 0.75 % of the assignments on
         ``bench_windows``' 10-min ``stopgo`` case against 0.29 %, 0.37 % against 0.12 % with
-        one sweep (``bench_windows_shift_break.json``), and with one sweep
+        one sweep (``bench_windows_shift_break.json`` against ``bench_windows.json``), and
+        with one sweep
         ``tests/test_windows.py``'s case goes past the 0.5 % it holds (0.54 %, at commit
         0dc874e). The KM baseline
         prices breaks at its own best, :data:`flowtrack.km.KM_P_BREAK`.

@@ -200,7 +200,7 @@ def solve_passes(
         identity, fresh, labels = _identities(chain, carried, context)
         if changed == 0 or k == n_passes - 1:
             break
-        costed_from_tracks = not isinstance(predictor, DetectionPrior)
+        costed_from_tracks = isinstance(predictor, TrackPredictor)
         predictor = _track_predictor(around, layout, model, labels, prior, predictor)
         # The next graph takes over the links of sources whose predictions did not change.
         reuse = (links, predictor.same_as_previous[nodes]) if costed_from_tracks else None

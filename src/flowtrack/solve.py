@@ -11,10 +11,11 @@ stage by stage (:mod:`flowtrack.compare`); each estimator may add finer keys of 
 
 ``build``
     Turning detections into what the method optimises over. Flow: the time-space graphs
-    (graph building and pricing, summed over windows and passes); KM: the detection features
+    (graph building and pricing, summed over windows and passes or sweeps, with the sweeps'
+    track predictors); KM: the detection features
     and the pre-filter.
 ``solve``
-    The optimisation itself. Flow: the min-cost flow solver, summed over windows and passes;
+    The optimisation itself. Flow: the min-cost flow solver, summed over windows and sweeps;
     KM: the sensor-by-sensor association with its Kalman updates.
 ``total``
     The whole ``fit``, including what neither stage covers (features of the windowed flow,

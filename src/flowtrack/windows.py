@@ -661,7 +661,8 @@ class WindowedFlowTracker:
         Processes solving windows at once (1 or 2, see the module docstring); the result does
         not depend on it. Default 1.
     progress : callable, optional
-        Called as ``progress(done, total)`` (windows) as the windows are decided.
+        Called as ``progress(done, total)`` as the windows are decided, counting each
+        window once per sweep (``total`` = sweeps × windows).
 
     Attributes
     ----------
@@ -682,20 +683,24 @@ class WindowedFlowTracker:
     windows_ : DataFrame
         One row per window, from the last sweep: ``window``, ``start``, ``end``, ``commit``
         (s), ``free`` (detections not committed before it), ``carried`` (heads it
-        received), ``edges``, ``tracks``, ``process`` (0 this one, 1 the worker whose
-        decisions were taken over when ``n_jobs = 2``); ``passes`` (sweeps that solved it),
-        ``build_s`` and ``solve_s`` (wall time, s) over the sweeps on corrected times.
+        received), ``neighbours`` (detections read around its nodes), ``edges``,
+        ``tracks``, ``process`` (0 this one, 1 the worker whose decisions were taken over
+        when ``n_jobs = 2``); ``passes`` (sweeps that solved it), ``build_s`` and
+        ``solve_s`` (wall time, s) over the sweeps on corrected times.
     sweeps_ : DataFrame
         One row per sweep: ``sweep``, ``kind`` (``clocks``: on the true times, costed from
         the detections; ``detections``; ``tracks``: costed from the previous sweep's
-        tracks), ``changed`` (detections whose track differs from the previous sweep's;
-        all of them for the first), ``build_s`` and ``solve_s`` (summed over windows) and
-        ``wall_s`` (s).
+        tracks), ``changed`` (detections whose chain track differs from the previous sweep's,
+        satellites counted as in no track, so the last sweep's satellites and tail exchanges
+        count too; all of them for the first), ``predictor_s`` (building the track predictor
+        the sweep is costed from, s; 0 for the others), ``build_s`` and ``solve_s`` (summed
+        over windows, s) and ``wall_s`` (the sweep's windows, s).
     result_ : Result
         :func:`flowtrack.tracks.build_result` of the labels.
     timings_ : dict
-        Wall time (s): ``features``, ``build`` and ``solve`` (sums over windows), ``windows``
-        (the windows' wall time, less than build + solve when ``n_jobs = 2``), ``result``,
+        Wall time (s): ``features``, ``build`` (the windows' graphs, summed over windows and
+        sweeps, and the sweeps' track predictors), ``solve`` (summed likewise), ``windows``
+        (the sweeps' wall time, less than build + solve when ``n_jobs = 2``), ``result``,
         ``total``.
     """
 
@@ -767,17 +772,19 @@ class WindowedFlowTracker:
         self.clock_offsets_ = clocks.sensor_offsets(raw, self.detection_offsets_, layout.n_sensors)
         self.features_ = clocks.corrected_features(raw, self.detection_offsets_)
         base = _problem(self.features_, layout, *settings, *grid, bool(self.exchanges))
-        predictor = None
+        predictor, predictor_s = None, 0.0
         while len(sweeps) < n_sweeps:
             last = len(sweeps) == n_sweeps - 1
             p = replace(base, predictor=predictor, finish=last)
             kind = "detections" if predictor is None else "tracks"
-            state = self._sweep(p, kind, sweeps, summary, n_sweeps, chain)
+            state = self._sweep(p, kind, sweeps, summary, n_sweeps, chain, predictor_s)
             chain = state.chain_labels()
             if not last:
+                start = time.perf_counter()
                 predictor = TrackPredictor(
                     self.features_, layout, model, chain, speed_mps=base.speed, previous=predictor
                 )
+                predictor_s = time.perf_counter() - start
         decided = time.perf_counter()
         self.labels_, self.satellite_ = state.labels, state.satellite
         self.n_tracks_ = int(np.unique(state.labels[state.labels >= 0]).size)
@@ -788,7 +795,8 @@ class WindowedFlowTracker:
         if len(every):
             per_window = every.groupby("window")
             for column in ("build_s", "solve_s", "passes"):
-                self.windows_[column] = per_window[column].sum().to_numpy()
+                total = per_window[column].sum()
+                self.windows_[column] = self.windows_["window"].map(total).to_numpy()
         self.result_ = build_result(
             detections, self.features_, state.labels, layout.n_lanes, satellite=state.satellite
         )
@@ -796,7 +804,8 @@ class WindowedFlowTracker:
         every = pd.DataFrame([r for records in sweeps for r in records])
         self.timings_ = {
             "features": featured - begin,
-            "build": float(every["build_s"].sum()) if len(every) else 0.0,
+            "build": (float(every["build_s"].sum()) if len(every) else 0.0)
+            + float(self.sweeps_["predictor_s"].sum()),
             "solve": float(every["solve_s"].sum()) if len(every) else 0.0,
             "windows": decided - featured,
             "result": done - decided,
@@ -804,8 +813,9 @@ class WindowedFlowTracker:
         }
         return self
 
-    def _sweep(self, p: _Problem, kind: str, sweeps: list, summary: list, n_sweeps, previous):
-        """Decide every window of ``p`` once; record its windows and the sweep's row."""
+    def _sweep(self, p, kind, sweeps, summary, n_sweeps, previous, predictor_s=0.0):
+        """Decide every window of ``p`` once; record its windows and the sweep's row
+        (``predictor_s``: the time taken to build ``p``'s predictor, s)."""
         start = time.perf_counter()
         progress = _share(self.progress, len(sweeps), n_sweeps)
         state, records = _run(p, int(self.n_jobs), progress)
@@ -816,6 +826,7 @@ class WindowedFlowTracker:
                 "sweep": len(summary),
                 "kind": kind,
                 "changed": track_changes(previous, state.chain_labels()),
+                "predictor_s": predictor_s,
                 "build_s": float(solved["build_s"].sum()) if len(solved) else 0.0,
                 "solve_s": float(solved["solve_s"].sum()) if len(solved) else 0.0,
                 "wall_s": time.perf_counter() - start,
