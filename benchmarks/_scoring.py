@@ -19,6 +19,7 @@ VARIANTS = {
     "km-clocks": ("km", {"calibrate_clocks": True}),
     "flow-1pass": ("flow", {"n_passes": 1}),
     "flow-2pass": ("flow", {"n_passes": 2}),
+    "flow-4pass": ("flow", {"n_passes": 4}),
     "flow-one-offset": ("flow", {"clock_memory": None}),
     "flow-no-exchanges": ("flow", {"exchanges": False}),
     "flow-break-1e-4": ("flow", {"model": {"p_break": 1e-4}}),
@@ -28,12 +29,12 @@ VARIANTS = {
 }
 """Benchmark names for a registered method with other options: ``km-clocks`` is the paper's
 KM given the flow method's clock estimate, so that only the optimisation (and the break
-prior) differs;
-``flow-1pass`` and ``flow-2pass`` are the flow with fewer re-weighting passes, to show what
-each pass buys; ``flow-one-offset`` the flow with one clock offset per sensor (no moving
-offsets, :mod:`flowtrack.clocks`); ``flow-no-exchanges`` the flow without the tail exchanges
-after its last pass (:mod:`flowtrack.exchanges`); ``flow-break-*`` and ``km-break-*`` a
-method with another break prior (``LinkModel.p_break``; the flow's default is 1e-3, KM's
+prior) differs; ``flow-1pass``, ``flow-2pass`` and ``flow-4pass`` are the flow with other
+numbers of re-weighting sweeps than its three, to show what each buys; ``flow-one-offset``
+the flow with one clock offset per sensor (no moving offsets, :mod:`flowtrack.clocks`);
+``flow-no-exchanges`` the flow without the tail exchanges in its last sweep
+(:mod:`flowtrack.exchanges`); ``flow-break-*`` and ``km-break-*`` a method with another break
+prior (``LinkModel.p_break``; the flow's default is 1e-3, KM's
 :data:`flowtrack.km.KM_P_BREAK`), a ``model`` dict being the :class:`LinkModel` defaults
 with those values."""
 

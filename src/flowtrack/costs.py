@@ -142,10 +142,9 @@ class LinkModel:
         1e-4 moving the grid by half a window changes 0.75 % of the assignments on
         ``bench_windows``' 10-min ``stopgo`` case against 0.29 %, 0.37 % against 0.12 % with
         one sweep (``bench_windows_shift_break.json`` against ``bench_windows.json``), and
-        with one sweep
-        ``tests/test_windows.py``'s case goes past the 0.5 % it holds (0.54 %, at commit
-        0dc874e). The KM baseline
-        prices breaks at its own best, :data:`flowtrack.km.KM_P_BREAK`.
+        with one sweep ``tests/test_windows.py``'s case goes past the 0.5 % it holds (0.54 %,
+        at commit 0dc874e). The KM baseline prices breaks at its own best,
+        :data:`flowtrack.km.KM_P_BREAK`.
     p_split : float
         Probability that a detection is followed at the same sensor by a second event of the
         same vehicle (a long vehicle whose field dips between axles). Default 0.03 (5–15 %

@@ -273,17 +273,17 @@ class Rows:
     detection ``i`` is row ``rows[i]`` of ``predictor``'s."""
 
     def __init__(self, predictor: LinkPredictor, rows: np.ndarray):
-        self.predictor, self.nodes = predictor, np.asarray(rows)
-        self.speed_mps = predictor.speed_mps[self.nodes]
+        self.predictor, self.rows = predictor, np.asarray(rows)
+        self.speed_mps = predictor.speed_mps[self.rows]
 
     def travel(self, source, dx_m):
-        return self.predictor.travel(self.nodes[source], dx_m)
+        return self.predictor.travel(self.rows[source], dx_m)
 
     def lane_prob(self, source):
-        return self.predictor.lane_prob(self.nodes[source])
+        return self.predictor.lane_prob(self.rows[source])
 
     def signature(self, source, target, same_line):
-        return self.predictor.signature(self.nodes[source], self.nodes[target], same_line)
+        return self.predictor.signature(self.rows[source], self.rows[target], same_line)
 
 
 def absorb_satellites(model, features, layout, predictor, labels, scores, carried, nodes):

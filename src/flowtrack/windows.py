@@ -767,7 +767,7 @@ class WindowedFlowTracker:
             state = self._sweep(first, "clocks", sweeps, summary, n_sweeps, None)
             chain = state.chain_labels()
             self.detection_offsets_ = clocks.estimate_offsets(
-                raw, state.chain_labels(), layout.n_sensors, self.clock_memory
+                raw, chain, layout.n_sensors, self.clock_memory
             )
         self.clock_offsets_ = clocks.sensor_offsets(raw, self.detection_offsets_, layout.n_sensors)
         self.features_ = clocks.corrected_features(raw, self.detection_offsets_)
@@ -801,12 +801,10 @@ class WindowedFlowTracker:
             detections, self.features_, state.labels, layout.n_lanes, satellite=state.satellite
         )
         done = time.perf_counter()
-        every = pd.DataFrame([r for records in sweeps for r in records])
         self.timings_ = {
             "features": featured - begin,
-            "build": (float(every["build_s"].sum()) if len(every) else 0.0)
-            + float(self.sweeps_["predictor_s"].sum()),
-            "solve": float(every["solve_s"].sum()) if len(every) else 0.0,
+            "build": float(self.sweeps_["build_s"].sum() + self.sweeps_["predictor_s"].sum()),
+            "solve": float(self.sweeps_["solve_s"].sum()),
             "windows": decided - featured,
             "result": done - decided,
             "total": done - begin,
