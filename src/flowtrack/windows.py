@@ -20,9 +20,9 @@ case against 0.12 % with one pass. With sweeps it is 0.29 %, and a windowed run 
 (``benchmarks/bench_windows.py``, ``bench_windows.json``). IDF1 is unchanged within noise
 (``benchmarks/bench_accuracy.py``): on ``stopgo``, 0.817 against 0.822 on seeds 1–3 and
 0.857 against 0.854 on seeds 4–7 (``bench_accuracy_heldout.json``); ``free`` and ``dense``
-are the same to 1e-4. The time is about the same (the hour's default run, back to back in
-an ad hoc pair of runs: 104.9 s against 102.9 s): no window reuses the links of an earlier
-pass, but no window builds two track predictors either.
+are the same to 1e-4. The time is about the same (the hour's default run, once each back to
+back: 104.9 s against 102.9 s, commands in ``benchmarks/README.md``): no window reuses the
+links of an earlier pass, but no window builds two track predictors either.
 
 Clocks. A sensor's clock offset belongs to the sensor, not to a window: it changes only at
 the sensor's NTP polls, minutes apart; estimated per window from a minute of tracks it is
@@ -87,9 +87,10 @@ every grid. How much moving the grid changes is measured by
 ``benchmarks/bench_windows.py`` (the 10 min ``stopgo`` case) and held by
 ``tests/test_windows.py`` (a 5 min one): the issue's 0.5 %, with one sweep and with the
 default three. The sweeps do not converge: on the test's case 16 % and then 12 % of the
-detections change track from one sweep to the next (``sweeps_``), so a fourth sweep would
-change the result again (it does not raise IDF1 on ``stopgo``: 0.817 with four sweeps
-on seeds 1–3, an ad hoc run).
+detections change track from one sweep to the next (``sweeps_``; the command is in the
+README), so a fourth sweep changes the result again; it does not improve it (IDF1 0.9949 /
+0.9942 / 0.8174 against 0.9956 / 0.9946 / 0.8173 on ``free`` / ``dense`` / ``stopgo``,
+variant ``flow-4pass`` in ``bench_accuracy_passes.json``).
 
 Parallel windows. With ``n_jobs = 2`` a forked worker solves the second half of the grid
 speculatively, starting with nothing carried, while this process solves the first half. The
