@@ -18,7 +18,7 @@ from flowtrack.graph import EdgeKind, build_graph
 from flowtrack.layout import Layout
 from flowtrack.simulate import simulate
 from flowtrack.solvers import solve_flow
-from flowtrack.windows import WindowedFlowTracker, assignment_changes, window_grid
+from flowtrack.windows import WindowedFlowTracker, _share, assignment_changes, window_grid
 
 # Small windows so that the toy scenes (≈ 20 s of traffic) cross several boundaries.
 SMALL = {"window_s": 6.0, "overlap_s": 2.0}
@@ -170,6 +170,28 @@ def test_deterministic(scene):
     sensors, _, detections, _ = scene
     runs = [WindowedFlowTracker(**SMALL).fit(detections, sensors).labels_ for _ in range(2)]
     assert np.array_equal(*runs)
+
+
+def test_progress_never_steps_back(scene):
+    sensors, _, detections, _ = scene
+    calls = []
+    tracker = WindowedFlowTracker(**SMALL, progress=lambda *c: calls.append(c))
+    tracker.fit(detections, sensors)
+    done, total = np.array(calls).T
+    assert np.all(np.diff(done) >= 0) and np.all(done <= total)
+    assert done[-1] == total[-1] == len(tracker.sweeps_) * len(tracker.windows_)
+    # A later sweep whose grid has one window more (the clock correction moved an end).
+    calls.clear()
+    first, second = (
+        _share(lambda *c: calls.append(c), 0, 2),
+        _share(lambda *c: calls.append(c), 5, 1),
+    )
+    for k in range(5):
+        first(k + 1, 5)
+    for k in range(6):
+        second(k + 1, 6)
+    done, total = np.array(calls).T
+    assert np.all(np.diff(done) > 0) and done[-1] == total[-1] == 11
 
 
 @pytest.mark.parametrize("n_passes, to_global", [(1, 0.005), (3, 0.01)])

@@ -663,7 +663,9 @@ class WindowedFlowTracker:
         not depend on it. Default 1.
     progress : callable, optional
         Called as ``progress(done, total)`` as the windows are decided, counting each
-        window once per sweep (``total`` = sweeps × windows).
+        window once per sweep: ``total`` is the windows of the sweeps done and the current
+        grid's for each sweep left (sweeps × windows unless the clock correction moved the
+        grid's ends); ``done`` never decreases.
 
     Attributes
     ----------
@@ -816,7 +818,7 @@ class WindowedFlowTracker:
         """Decide every window of ``p`` once; record its windows and the sweep's row
         (``predictor_s``: the time taken to build ``p``'s predictor, s)."""
         start = time.perf_counter()
-        progress = _share(self.progress, len(sweeps), n_sweeps)
+        progress = _share(self.progress, sum(map(len, sweeps)), n_sweeps - len(sweeps))
         state, records = _run(p, int(self.n_jobs), progress)
         sweeps.append(records)
         solved = pd.DataFrame(records)
@@ -838,8 +840,12 @@ class WindowedFlowTracker:
         return self.fit(detections, layout).labels_
 
 
-def _share(progress, sweep: int, n_sweeps: int):
-    """``progress`` for one of ``n_sweeps`` sweeps over the grid, each an equal share."""
+def _share(progress, done_before: int, sweeps_left: int):
+    """``progress`` for a sweep that follows ``done_before`` windows of earlier sweeps, its
+    total counting this grid's windows for each of the ``sweeps_left`` sweeps (this one
+    included). The clock correction may move the data's first or last detection across a
+    window edge, so the grid of a later sweep may differ by a window: the total may then
+    change, but what is done never steps back."""
     if progress is None:
         return None
-    return lambda done, total: progress(sweep * total + done, n_sweeps * total)
+    return lambda done, total: progress(done_before + done, done_before + sweeps_left * total)
