@@ -1,0 +1,338 @@
+"""Is it the search or the link model that limits the flow tracker in stop-and-go traffic?
+
+Run from the repository root::
+
+    PYTHONPATH=src nice python benchmarks/bench_link_limit.py      # ~8 min
+
+Cases: those of ``bench_accuracy.py`` (the simulator's ``free``, ``dense`` and ``stopgo`` on
+the paper's road, 5 min, seeds 1–3, default faults). Three measurements:
+
+``oracle``
+    Each case is tracked by :class:`flowtrack.flow.FlowTracker` (one window over the case,
+    the default sweeps), then once more on the same clock-corrected detections with one
+    pass costed from the *truth*: a :class:`flowtrack.predictors.TrackPredictor` made from
+    the truth vehicles' own detections (kind ``vehicle``), so every link's source has the
+    state that perfect earlier decisions would give it. If the re-weighting's own tracks were
+    what held the tracker back, this pass would score far higher. IDF1 and track accuracy
+    (:func:`flowtrack.metrics.evaluate`) of both. Then the same pass with the travel times
+    of :class:`NewellTimes`: where a source's truth vehicle has a leader, the link's
+    travel time is predicted from that leader's true trajectory (see ``queue``), an upper
+    bound on what a car-following prediction could buy.
+``terms``
+    In that truth-costed pass: the wrong hops (a truth vehicle's detection whose chain
+    successor belongs to another vehicle) whose wrong target is at the sensor of the true
+    one, so that both links miss the same sensors. Per score term of
+    :func:`flowtrack.costs.link_loglik`: the share of those hops on which the term scores the
+    wrong link higher, and the median difference (wrong − true, nats).
+``queue``
+    On the ``stopgo`` cases, the true hops of a vehicle from one sensor to the next on the
+    same line (5–20 m apart) at a true mean speed below 10 m/s: the error (s) of the arrival
+    time at the second sensor predicted by (a) the truth-made track predictor (the vehicle's
+    own filtered state: what the link model scores the hop by), with the spread it claims,
+    and (b) Newell's car-following model with the vehicle's true leader: the follower's
+    trajectory is its leader's moved by one jam spacing ``δ`` (the leader's length + 2 m, the
+    simulator's IDM jam gap) in space and some delay in time, so that its travel time between
+    ``x₁`` and ``x₂`` is the leader's between ``x₁ + δ`` and ``x₂ + δ`` (the leader's true
+    trajectory interpolated). The leader is the nearest vehicle ahead in the same lane at the
+    second of the hop's start. Median and 90th percentile of the absolute errors.
+
+Prints the tables and writes ``benchmarks/results/bench_link_limit.json``. Measures, never
+asserts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from _cases import PAPER_ROAD, simulated_case
+from _results import RESULTS_DIR, command, machine, write_json
+
+SCENARIOS = ("free", "dense", "stopgo")
+TERMS = ("time", "lane", "occupancy", "strength", "merged", "total")
+SPEED_BINS = (0.0, 1.0, 2.0, 5.0, 10.0)
+"""True mean speeds (m/s) of the ``queue`` measurement's hops, bin edges."""
+JAM_GAP_M = 2.0
+"""The simulator's IDM jam gap ``s0`` for every class (m): jam spacing = length + s0."""
+NEWELL_SD_S, NEWELL_CV = 0.5, 0.1
+"""Spread claimed for a Newell travel time: 0.5 s ⊕ 10 % of it (a choice of this benchmark,
+about the errors ``queue`` measures in slow traffic)."""
+
+
+def load(folder: Path):
+    """Sensors, detections, truth and layout of a case."""
+    from flowtrack import io
+    from flowtrack.layout import Layout
+
+    sensors = io.read_sensors(folder / "sensors.csv")
+    detections = io.read_detections(folder / "detections.csv", sensors)
+    return sensors, detections, io.read_truth(folder), Layout.from_frame(sensors)
+
+
+def truth_labels(detections: pd.DataFrame, truth) -> np.ndarray:
+    """Truth vehicle number of each detection of kind ``vehicle``, −1 for every other."""
+    kind = detections[["det_id"]].merge(truth.detections, on="det_id", how="left")
+    codes = pd.factorize(kind["vehicle_id"])[0]
+    return np.where(kind["kind"].to_numpy() == "vehicle", codes, -1)
+
+
+def scores(detections, sensors, layout, truth, features, labels, satellite) -> dict:
+    """IDF1 and track accuracy of a labelling (:func:`flowtrack.metrics.evaluate`)."""
+    from flowtrack import io, metrics
+    from flowtrack.tracks import build_result
+
+    result = build_result(detections, features, labels, layout.n_lanes, satellite=satellite)
+    plain = io.Truth(truth.detections, truth.vehicles, None)
+    s = metrics.evaluate(result, plain, sensors=sensors, detections=detections)
+    return {"idf1": s.idf1, "track_accuracy": s.track_accuracy}
+
+
+def oracle_run(folder: Path):
+    """The default FlowTracker and one pass costed from the truth, on the same features."""
+    from flowtrack.costs import LinkModel
+    from flowtrack.features import local_speed
+    from flowtrack.flow import FlowTracker, solve_passes
+    from flowtrack.predictors import TrackPredictor
+
+    sensors, detections, truth, layout = load(folder)
+    model = LinkModel()
+    tracker = FlowTracker(model=model).fit(detections, sensors)
+    features = tracker.features_
+    labels = truth_labels(detections, truth)
+    speed = local_speed(features, v_min_mps=model.v_min_mps, v_max_mps=model.v_max_mps)
+    predictor = TrackPredictor(features, layout, model, labels, speed_mps=speed)
+    found = solve_passes(features, layout, model, n_passes=1, predictor=predictor)
+    newell = NewellTimes(predictor, features, detections, truth, labels)
+    car_following = solve_passes(features, layout, model, n_passes=1, predictor=newell)
+    args = (detections, sensors, layout, truth, features)
+    rows = {
+        "flow": scores(*args, tracker.labels_, tracker.satellite_),
+        "truth-costed pass": scores(*args, found.labels, found.satellite),
+        "truth-costed pass, Newell times": scores(
+            *args, car_following.labels, car_following.satellite
+        ),
+    }
+    return rows, (model, features, predictor, labels, found)
+
+
+class NewellTimes:
+    """A :class:`flowtrack.graph.LinkPredictor`: ``predictor``'s, except that the travel
+    time from a detection whose truth vehicle has a leader (:func:`leaders`) over ``dx`` is
+    the leader's true one between ``x + δ`` and ``x + dx + δ`` (``δ`` its jam spacing), with
+    spread :data:`NEWELL_SD_S` ⊕ :data:`NEWELL_CV`."""
+
+    def __init__(self, predictor, features, detections, truth, truth_label):
+        self.predictor, self.speed_mps = predictor, predictor.speed_mps
+        self.x = features["x_m"].to_numpy()
+        names = detections[["det_id"]].merge(truth.detections, on="det_id", how="left")
+        own = np.flatnonzero(truth_label >= 0)
+        self.leader = np.full(self.x.size, "", dtype=object)
+        t = features["t_on"].to_numpy()
+        self.leader[own] = leaders(truth.trajectories, names["vehicle_id"].to_numpy()[own], t[own])
+        self.spacing = truth.vehicles.set_index("vehicle_id")["length_m"] + JAM_GAP_M
+        self.paths = passing_times(truth.trajectories)
+
+    def lane_prob(self, source):
+        return self.predictor.lane_prob(source)
+
+    def signature(self, source, target, same_line):
+        return self.predictor.signature(source, target, same_line)
+
+    def travel(self, source, dx_m):
+        source = np.asarray(source)
+        dx = np.broadcast_to(np.asarray(dx_m, dtype=float), source.shape)
+        mean, var = (v.copy() for v in self.predictor.travel(source, dx))
+        lead = self.leader[source]
+        use = (lead != "") & (dx > 1.0)
+        for leader in np.unique(lead[use]):
+            e = np.flatnonzero(use & (lead == leader))
+            start = self.x[source[e]] + self.spacing[leader]
+            path = self.paths[leader]
+            tau = time_at(path, start + dx[e]) - time_at(path, start)
+            ok = np.isfinite(tau)
+            e, tau = e[ok], np.maximum(tau[ok], 1e-3)
+            mean[e], var[e] = tau, NEWELL_SD_S**2 + (NEWELL_CV * tau) ** 2
+        return mean, var
+
+
+def wrong_hops(features, truth_label, labels, satellite):
+    """Sources, true targets and wrong targets of the wrong hops: a truth vehicle's chain
+    detection whose successor in its track's chain (road order) is another vehicle's."""
+    order = np.lexsort((features["t_on"].to_numpy(), features["x_m"].to_numpy(), labels))
+    order = order[(labels[order] >= 0) & ~satellite[order]]
+    successor = np.full(labels.size, -1)
+    same = labels[order][1:] == labels[order][:-1]
+    successor[order[:-1][same]] = order[1:][same]
+    own = np.flatnonzero(truth_label >= 0)
+    own = own[np.lexsort((features["t_on"].to_numpy()[own], features["x_m"].to_numpy()[own]))]
+    own = own[np.argsort(truth_label[own], kind="stable")]
+    same = truth_label[own][1:] == truth_label[own][:-1]
+    source, true = own[:-1][same], own[1:][same]
+    took = successor[source]
+    wrong = (took >= 0) & (truth_label[np.maximum(took, 0)] != truth_label[source])
+    return source[wrong], true[wrong], took[wrong]
+
+
+def term_table(model, features, predictor, truth_label, found) -> dict:
+    """Which score terms prefer the wrong targets (see the module docstring)."""
+    from flowtrack.graph import link_scores
+
+    source, true, took = wrong_hops(features, truth_label, found.labels, found.satellite)
+    sensor = features["sensor"].to_numpy()
+    at = sensor[true] == sensor[took]
+    source, true, took = source[at], true[at], took[at]
+    zero = np.zeros(source.size, dtype=np.int64)
+    right = link_scores(model, features, predictor, source, true, zero)
+    wrong = link_scores(model, features, predictor, source, took, zero)
+    diff = {t: wrong[t].to_numpy() - right[t].to_numpy() for t in TERMS}
+    row = {"wrong_hops": int(source.size)}
+    for t in TERMS:
+        row[f"{t} prefers wrong"] = float(np.mean(diff[t] > 0)) if source.size else np.nan
+        row[f"{t} median diff"] = float(np.median(diff[t])) if source.size else np.nan
+    return row
+
+
+def passing_times(trajectories: pd.DataFrame):
+    """Per vehicle, its truth trajectory as (t, running-maximum x) arrays, for the time at
+    which it first reaches a position."""
+    return {
+        v: (g["t"].to_numpy(), np.maximum.accumulate(g["x_m"].to_numpy()))
+        for v, g in trajectories.groupby("vehicle_id", sort=False)
+    }
+
+
+def time_at(track, x: np.ndarray) -> np.ndarray:
+    """When a vehicle first reaches each position ``x`` (s); NaN outside its trajectory."""
+    t, pos = track
+    j = np.searchsorted(pos, x)
+    inside = (j > 0) & (j < pos.size)
+    j = np.clip(j, 1, pos.size - 1)
+    span = np.maximum(pos[j] - pos[j - 1], 1e-9)
+    out = t[j - 1] + (x - pos[j - 1]) / span * (t[j] - t[j - 1])
+    return np.where(inside, out, np.nan)
+
+
+def leaders(trajectories: pd.DataFrame, vehicle: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The nearest vehicle ahead in the same lane of each ``vehicle`` at the second nearest
+    ``t`` ("" where none)."""
+    frame = trajectories.assign(second=trajectories["t"].round().astype(np.int64))
+    frame = frame.sort_values(["second", "lane", "x_m"], kind="stable")
+    ahead = frame["vehicle_id"].shift(-1)
+    same = (frame["second"].shift(-1) == frame["second"]) & (
+        frame["lane"].shift(-1) == frame["lane"]
+    )
+    frame = frame.assign(leader=ahead.where(same, ""))
+    query = pd.DataFrame({"vehicle_id": vehicle, "second": np.round(t).astype(np.int64)})
+    found = query.merge(frame[["vehicle_id", "second", "leader"]], how="left")
+    return found["leader"].fillna("").to_numpy()
+
+
+def queue_table(folder: Path, model, features, predictor, truth_label) -> pd.DataFrame:
+    """Arrival-time errors of the own-state and Newell predictions (module docstring)."""
+    _, detections, truth, _ = load(folder)
+    names = detections[["det_id"]].merge(truth.detections, on="det_id", how="left")
+    names = names["vehicle_id"].to_numpy()
+    x, t = features["x_m"].to_numpy(), features["t_on"].to_numpy()
+    line = features["line"].to_numpy()
+    own = np.flatnonzero(truth_label >= 0)
+    own = own[np.lexsort((x[own], line[own], truth_label[own]))]
+    nxt = (truth_label[own][1:] == truth_label[own][:-1]) & (line[own][1:] == line[own][:-1])
+    a, b = own[:-1][nxt], own[1:][nxt]
+    dx = x[b] - x[a]
+    speed = dx / np.maximum(t[b] - t[a], 1e-6)
+    keep = (dx > 5.0) & (dx < 20.0) & (speed < SPEED_BINS[-1])
+    a, b, dx, speed = a[keep], b[keep], dx[keep], speed[keep]
+    mean, var = predictor.travel(a, dx)
+    lead = leaders(truth.trajectories, names[a], t[a])
+    length = truth.vehicles.set_index("vehicle_id")["length_m"]
+    paths = passing_times(truth.trajectories)
+    newell = np.full(a.size, np.nan)
+    for leader in np.unique(lead[lead != ""]):
+        e = np.flatnonzero(lead == leader)
+        shift = length[leader] + JAM_GAP_M
+        travel = time_at(paths[leader], x[b[e]] + shift) - time_at(paths[leader], x[a[e]] + shift)
+        newell[e] = t[b[e]] - t[a[e]] - travel
+    return pd.DataFrame(
+        {
+            "speed_bin": pd.cut(speed, SPEED_BINS).astype(str),
+            "own_error_s": np.abs(t[b] - t[a] - mean),
+            "own_claimed_sd_s": np.sqrt(var),
+            "newell_error_s": np.abs(newell),
+        }
+    )
+
+
+def summarise_queue(hops: pd.DataFrame) -> pd.DataFrame:
+    """Median and 90th percentile of the errors per speed bin."""
+    g = hops.groupby("speed_bin", sort=True)
+    return pd.DataFrame(
+        {
+            "hops": g.size(),
+            "own median s": g["own_error_s"].median(),
+            "own p90 s": g["own_error_s"].quantile(0.9),
+            "own claimed sd s": g["own_claimed_sd_s"].median(),
+            "newell median s": g["newell_error_s"].median(),
+            "newell p90 s": g["newell_error_s"].quantile(0.9),
+            "newell with leader": g["newell_error_s"].apply(lambda s: float(s.notna().mean())),
+        }
+    )
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seeds", default="1,2,3", help="comma-separated simulator seeds")
+    parser.add_argument("--duration", type=float, default=300.0, help="seconds per case")
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR / "bench_link_limit.json")
+    args = parser.parse_args(argv)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    oracle, terms, hops = [], [], []
+    for scenario in SCENARIOS:
+        for seed in seeds:
+            name = f"{scenario}-{args.duration:g}s-seed{seed}-paper"
+            settings = {"scenario": scenario, "duration_s": args.duration, "seed": seed}
+            folder = simulated_case(name, **settings, **PAPER_ROAD)
+            rows, (model, features, predictor, labels, found) = oracle_run(folder)
+            for method, row in rows.items():
+                oracle.append({"scenario": scenario, "seed": seed, "method": method, **row})
+            term = term_table(model, features, predictor, labels, found)
+            terms.append({"scenario": scenario, "seed": seed, **term})
+            if scenario == "stopgo":
+                queue = queue_table(folder, model, features, predictor, labels)
+                hops.append(queue.assign(seed=seed))
+            print(f"{name}: {rows}", flush=True)
+    oracle = pd.DataFrame(oracle)
+    terms = pd.DataFrame(terms)
+    mean = oracle.groupby(["scenario", "method"], sort=False)[["idf1", "track_accuracy"]].mean()
+    print("\nIDF1 and track accuracy, mean over seeds")
+    print(mean.to_string(float_format="{:.4f}".format))
+    shares = terms.groupby("scenario", sort=False).mean(numeric_only=True).drop(columns="seed")
+    print("\nWrong hops of the truth-costed pass: which terms prefer the wrong target")
+    print(shares.T.to_string(float_format="{:.3f}".format))
+    queue = summarise_queue(pd.concat(hops, ignore_index=True))
+    print("\nstopgo: arrival-time errors of slow true hops, own state against Newell")
+    print(queue.to_string(float_format="{:.2f}".format))
+    write_json(
+        args.out,
+        {
+            "benchmark": "bench_link_limit: the search or the link model",
+            "command": command("bench_link_limit.py", argv),
+            "machine": machine(),
+            "road": PAPER_ROAD,
+            "duration_s": args.duration,
+            "seeds": seeds,
+            "oracle_mean": mean.reset_index().to_dict(orient="records"),
+            "oracle_runs": oracle.to_dict(orient="records"),
+            "terms_mean": shares.reset_index().to_dict(orient="records"),
+            "terms_runs": terms.to_dict(orient="records"),
+            "queue": queue.reset_index().to_dict(orient="records"),
+        },
+    )
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
