@@ -2,33 +2,36 @@
 
 Run from the repository root::
 
-    PYTHONPATH=src nice python benchmarks/bench_link_limit.py      # ~8 min
+    PYTHONPATH=src nice python benchmarks/bench_link_limit.py      # ~12 min
 
 Cases: those of ``bench_accuracy.py`` (the simulator's ``free``, ``dense`` and ``stopgo`` on
 the paper's road, 5 min, seeds 1–3, default faults). Three measurements:
 
 ``oracle``
     Each case is tracked by :class:`flowtrack.flow.FlowTracker` (one window over the case,
-    the default sweeps), then once more on the same clock-corrected detections with one
-    pass costed from the *truth*: a :class:`flowtrack.predictors.TrackPredictor` made from
-    the truth vehicles' own detections (kind ``vehicle``), so every link's source has the
-    state that perfect earlier decisions would give it. If the re-weighting's own tracks were
-    what held the tracker back, this pass would score far higher. IDF1 and track accuracy
-    (:func:`flowtrack.metrics.evaluate`) of both. Then the same pass with the travel times
-    of :class:`NewellTimes`: where a source's truth vehicle has a leader, the link's
+    the default sweeps), and by the same with ``LinkModel.follow_speed_mps`` 0 (no vehicle
+    predicted from its leader's track), then once more on the same clock-corrected
+    detections with one pass costed from the *truth*: a
+    :class:`flowtrack.predictors.TrackPredictor` made from the truth vehicles' own
+    detections (kind ``vehicle``), so every link's source has the state that perfect earlier
+    decisions would give it; without following (its own state only), and with (its leader's
+    truth track). If the re-weighting's own tracks were what held the tracker back, these
+    passes would score far higher. IDF1 and track accuracy
+    (:func:`flowtrack.metrics.evaluate`). Then the pass without following with the travel
+    times of :class:`NewellTimes`: where a source's truth vehicle has a leader, the link's
     travel time is predicted from that leader's true trajectory (see ``queue``), an upper
     bound on what a car-following prediction could buy.
 ``terms``
-    In that truth-costed pass: the wrong hops (a truth vehicle's detection whose chain
-    successor belongs to another vehicle) whose wrong target is at the sensor of the true
-    one, so that both links miss the same sensors. Per score term of
+    In the truth-costed pass without following: the wrong hops (a truth vehicle's detection
+    whose chain successor belongs to another vehicle) whose wrong target is at the sensor of
+    the true one, so that both links miss the same sensors. Per score term of
     :func:`flowtrack.costs.link_loglik`: the share of those hops on which the term scores the
     wrong link higher, and the median difference (wrong − true, nats).
 ``queue``
     On the ``stopgo`` cases, the true hops of a vehicle from one sensor to the next on the
     same line (5–20 m apart) at a true mean speed below 10 m/s: the error (s) of the arrival
-    time at the second sensor predicted by (a) the truth-made track predictor (the vehicle's
-    own filtered state: what the link model scores the hop by), with the spread it claims,
+    time at the second sensor predicted by (a) the truth-made track predictor without
+    following (the vehicle's own filtered state), with the spread it claims,
     and (b) Newell's car-following model with the vehicle's true leader: the follower's
     trajectory is its leader's moved by one jam spacing ``δ`` (the leader's length + 2 m, the
     simulator's IDM jam gap) in space and some delay in time, so that its travel time between
@@ -91,7 +94,8 @@ def scores(detections, sensors, layout, truth, features, labels, satellite) -> d
 
 
 def oracle_run(folder: Path):
-    """The default FlowTracker and one pass costed from the truth, on the same features."""
+    """The default FlowTracker, the same without following, and the truth-costed passes on
+    the default's features (see the module docstring)."""
     from flowtrack.costs import LinkModel
     from flowtrack.features import local_speed
     from flowtrack.flow import FlowTracker, solve_passes
@@ -100,22 +104,29 @@ def oracle_run(folder: Path):
     sensors, detections, truth, layout = load(folder)
     model = LinkModel()
     tracker = FlowTracker(model=model).fit(detections, sensors)
+    alone = FlowTracker(model=LinkModel(follow_speed_mps=0.0)).fit(detections, sensors)
     features = tracker.features_
     labels = truth_labels(detections, truth)
     speed = local_speed(features, v_min_mps=model.v_min_mps, v_max_mps=model.v_max_mps)
-    predictor = TrackPredictor(features, layout, model, labels, speed_mps=speed)
-    found = solve_passes(features, layout, model, n_passes=1, predictor=predictor)
-    newell = NewellTimes(predictor, features, detections, truth, labels)
-    car_following = solve_passes(features, layout, model, n_passes=1, predictor=newell)
+    own = TrackPredictor(features, layout, model, labels, speed_mps=speed, follow=False)
+    following = TrackPredictor(features, layout, model, labels, speed_mps=speed)
+    newell = NewellTimes(own, features, detections, truth, labels)
     args = (detections, sensors, layout, truth, features)
     rows = {
         "flow": scores(*args, tracker.labels_, tracker.satellite_),
-        "truth-costed pass": scores(*args, found.labels, found.satellite),
-        "truth-costed pass, Newell times": scores(
-            *args, car_following.labels, car_following.satellite
-        ),
+        "flow, no following": scores(*args, alone.labels_, alone.satellite_),
     }
-    return rows, (model, features, predictor, labels, found)
+    passes = {
+        "truth-costed pass, no following": own,
+        "truth-costed pass": following,
+        "truth-costed pass, Newell times": newell,
+    }
+    for name, predictor in passes.items():
+        found = solve_passes(features, layout, model, n_passes=1, predictor=predictor)
+        rows[name] = scores(*args, found.labels, found.satellite)
+        if predictor is own:
+            first = found
+    return rows, (model, features, own, labels, first)
 
 
 class NewellTimes:

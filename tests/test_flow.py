@@ -121,11 +121,14 @@ def test_track_predictor_reuses_unchanged_tracks_exactly():
     assert np.array_equal(reused.speed_mps, fresh.speed_mps)
 
 
-def test_a_build_that_reuses_unchanged_links_gives_the_same_graph():
+@pytest.mark.parametrize("speed_mps", [25.0, 5.0])
+def test_a_build_that_reuses_unchanged_links_gives_the_same_graph(speed_mps):
+    # At 5 m/s the followers are predicted from their leaders' tracks: a follower of the
+    # changed track has new links though its own track is the same.
     from flowtrack.graph import build_graph, build_graph_links
     from flowtrack.predictors import TrackPredictor
 
-    sensors, detections, truth = make_scene(3, n_vehicles=12)
+    sensors, detections, truth = make_scene(3, n_vehicles=12, speed_mps=speed_mps)
     layout = Layout.from_frame(sensors)
     f = detection_features(detections, layout)
     changed = truth.copy()

@@ -187,6 +187,13 @@ class LinkModel:
         Slowest vehicle, m/s, whose links are read as merged events: below it a vehicle's
         occupancy (length over speed) changes too much from one sensor to the next to tell
         its own from a merged one. Default 15 (a GUESS; the clock estimate's steady speed).
+    follow_speed_mps : float
+        Below this speed a tracked vehicle with a leader is predicted to follow it, m/s:
+        when the re-weighting costs links from tracks
+        (:class:`flowtrack.predictors.TrackPredictor`), its travel times are its leader's
+        one jam spacing further on (Newell's car-following model). Default 15 (chosen among
+        10, 15, 20 and 45 on ``bench_accuracy``'s ``stopgo`` cases, seeds 1–3, ad hoc);
+        0 turns it off.
     v_min_mps, v_max_mps : float
         Feasible speeds, m/s (0.3–45): links implying other speeds are not considered.
     """
@@ -223,6 +230,7 @@ class LinkModel:
     p_signature_outlier: float = 0.03
     p_merged: float = 0.01
     merged_min_speed_mps: float = 15.0
+    follow_speed_mps: float = 15.0
     v_min_mps: float = 0.3
     v_max_mps: float = 45.0
 

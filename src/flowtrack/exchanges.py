@@ -254,8 +254,9 @@ class _Context:
         rows, node_of = np.concatenate(rows), np.concatenate(nodes_of)
         group = np.concatenate(groups)
         virtual = self.features.iloc[rows].reset_index(drop=True)
+        # Four versions of two tracks: no vehicle's leader is among them.
         predictor = TrackPredictor(
-            virtual, self.layout, self.model, group, speed_mps=self.speed[rows]
+            virtual, self.layout, self.model, group, speed_mps=self.speed[rows], follow=False
         )
         link = np.flatnonzero((group[1:] == group[:-1]) & (node_of[:-1] >= 0))
         a, b = node_of[link], node_of[link + 1]

@@ -228,8 +228,9 @@ def solve_passes(
             identity, fresh, labels = _identities(chain, carried, context)
         rows[-1]["exchanges"] = made
         rows[-1]["build_s"] += time.perf_counter() - start
-    # The satellites hang on the final tracks, predicted from themselves.
-    predictor = _track_predictor(around, layout, model, labels, prior, predictor)
+    # The satellites hang on the final tracks, predicted from themselves: not from leaders,
+    # whose tracks a window cuts at its end.
+    predictor = _track_predictor(around, layout, model, labels, prior, predictor, follow=False)
     scores = track_scores(graph, solution.flow, chain)
     scores.index = identity[scores.index.to_numpy()]
     absorbed, satellite = absorb_satellites(
@@ -246,12 +247,12 @@ def solve_passes(
     )
 
 
-def _track_predictor(around, layout, model, labels, prior, predictor):
+def _track_predictor(around, layout, model, labels, prior, predictor, follow=True):
     """The tracks' predictor over ``around`` for ``labels``, taking over what it can from
-    ``predictor`` when that is a :class:`TrackPredictor` too."""
+    ``predictor`` when that is a :class:`TrackPredictor` too (``follow``: see it)."""
     previous = predictor if isinstance(predictor, TrackPredictor) else None
     return TrackPredictor(
-        around, layout, model, labels, speed_mps=prior.speed_mps, previous=previous
+        around, layout, model, labels, speed_mps=prior.speed_mps, previous=previous, follow=follow
     )
 
 

@@ -7,6 +7,12 @@ detections up to and including the source, its lane distribution filtered over t
 detections (:func:`lane_filter`), its last field strength seen on every lane line, and its
 magnetic length. Sources in no track fall back to the bare-detection prior.
 
+In congested traffic (below ``LinkModel.follow_speed_mps``) a tracked source's travel times come
+from the track of the vehicle ahead of it instead (:class:`LeaderPaths`): Newell's
+car-following model makes a follower's trajectory its leader's moved by one jam spacing in
+space and a delay in time, so the leader's track says when the follower will stop and move
+on, which its own speed cannot.
+
 Re-costing the time-space graph with it and solving again is the iterative re-weighting of the
 global optimiser: a constant-velocity vehicle's consecutive links are not independent, and the
 track state carries what one detection cannot (its speed before a stop, the strength it shows
@@ -33,8 +39,19 @@ OCCUPANCY_MEMORY = 4
 """Detections of a track over which its occupancy is averaged."""
 
 STEADY_SPEED_MPS = 10.0
-"""Below this Kalman speed a vehicle's next arrival is predicted from the local traffic speed
-instead of its own: in a queue a vehicle's speed says little about when it moves on."""
+"""Below this Kalman speed a vehicle's next arrival is not predicted from its own state: in a
+queue a vehicle's speed says little about when it moves on. It is predicted from its leader's
+track where it has one (``LinkModel.follow_speed_mps``), else from the local traffic speed."""
+
+JAM_SPACING_M = 6.5
+"""Newell's jam spacing, m: front to front of two cars stopped in a queue (a car's ~4.5 m and
+the ~2 m gap the simulator's IDM keeps, ``min_gap_m``). A GUESS for real traffic."""
+
+FOLLOW_SD_S, FOLLOW_CV = 1.0, 0.2
+"""Spread of a travel time predicted from the leader's track: ``1 s ⊕ 20 %`` of it. With the
+true leader and its true trajectory the median error is 0.2–0.5 s below 5 m/s
+(``benchmarks/bench_link_limit.py``); a leader's track from an earlier solution is wrong
+more often, and the time term's stop component takes the tail."""
 
 
 class TrackPredictor:
@@ -58,6 +75,10 @@ class TrackPredictor:
         the Kalman states and filtered lanes of tracks whose members are the same in both
         labellings are taken from it instead of filtered again (they would be identical), and
         ``same_as_previous`` says which predictions are unchanged.
+    follow : bool
+        Whether slow tracked sources are predicted from their leaders' tracks
+        (``LinkModel.follow_speed_mps``). False where ``labels`` do not hold whole tracks of every
+        vehicle: a window's tracks cut at its end, or a few tracks' alternatives.
 
     Notes
     -----
@@ -78,6 +99,7 @@ class TrackPredictor:
         q: float = SMOOTHING_Q,
         speed_mps: np.ndarray | None = None,
         previous: TrackPredictor | None = None,
+        follow: bool = True,
     ):
         self.model = model
         self.q = q
@@ -99,6 +121,7 @@ class TrackPredictor:
         self._log_occ_var = np.zeros(n)
         self._line_strength = np.full((n, layout.n_lines), np.nan)
         self._lane_prob = self._prior.lane_prob(np.arange(n)).copy()
+        self._leaders = None
         if rows.size == 0:
             return
         t = features["t_on"].to_numpy()[rows]
@@ -140,19 +163,48 @@ class TrackPredictor:
             if previous is not None:
                 self._lane_prob[same] = previous._lane_prob[same]
         self._line = features["line"].to_numpy()
+        if follow:
+            self._leaders = LeaderPaths(features, labels, self._lane_prob.argmax(axis=1))
+        # A follower's prediction is its leader's track's: unchanged only if that is too.
+        follows = self._follows(np.arange(n))
+        if previous is not None:
+            follows |= previous._follows(np.arange(n))
+        self.same_as_previous &= ~follows
+
+    def _follows(self, source):
+        """Whether each source's arrivals are predicted from its leader's track."""
+        if self._leaders is None:
+            return np.zeros(np.shape(source), dtype=bool)
+        slow = self.tracked[source] & (self.speed_mps[source] < self.model.follow_speed_mps)
+        return slow & (self._leaders.leader[source] >= 0)
 
     def travel(self, source, dx_m):
-        """Travel time (s) over ``dx_m`` from the source's Kalman state, and its variance (s²)."""
+        """Travel time (s) over ``dx_m`` from the source's Kalman state, and its variance (s²).
+
+        A source slower than ``model.follow_speed_mps`` with a leader takes Newell's
+        car-following prediction instead (:meth:`LeaderPaths.travel`: its leader's travel
+        time one jam spacing further on), within :data:`FOLLOW_SD_S` ⊕ :data:`FOLLOW_CV`;
+        where the leader's track does not span the hop, the own state's prediction (the local
+        traffic speed's below :data:`STEADY_SPEED_MPS`).
+        """
         source = np.asarray(source)
-        mean, var = self._prior.travel(source, dx_m)
+        dx = np.broadcast_to(np.asarray(dx_m, dtype=float), source.shape)
+        mean, var = self._prior.travel(source, dx)
+        mean, var = mean.copy(), var.copy()
         tracked = self.tracked[source] & (self.speed_mps[source] >= STEADY_SPEED_MPS)
         if tracked.any():
             src = source[tracked]
             x, P = self._x[src], self._P[src]
-            target = x[:, 0] + np.asarray(dx_m, dtype=float)[tracked]
+            target = x[:, 0] + dx[tracked]
             tau, tau_var = kalman.predict_arrival(x, P, target, self.q, v_min=self.model.v_min_mps)
-            mean, var = mean.copy(), var.copy()
             mean[tracked], var[tracked] = tau, tau_var
+        follows = np.flatnonzero(self._follows(source) & (dx > 0))
+        if follows.size:
+            tau = self._leaders.travel(source[follows], dx[follows])
+            ok = np.isfinite(tau)
+            at = follows[ok]
+            mean[at] = tau[ok]
+            var[at] = FOLLOW_SD_S**2 + (FOLLOW_CV * tau[ok]) ** 2
         return mean, var
 
     def lane_prob(self, source):
@@ -188,6 +240,57 @@ class TrackPredictor:
         log_str[idx[known]] = on_line[known]
         same[idx[known]] = True
         return log_occ, occ_var, log_str, str_var, same
+
+
+class LeaderPaths:
+    """Each tracked detection's leader and every track's passing times, for Newell's
+    car-following prediction (:meth:`TrackPredictor.travel`).
+
+    A detection's leader is the track of the detection before it in time at the same sensor
+    among those whose tracks are in the same lane there (``lane``, e.g. each detection's most
+    probable); −1 for the first. A track passes a position at the time linearly interpolated
+    between its detections on either side (any line), in the road's ``(x, t)`` order.
+    """
+
+    def __init__(self, features: pd.DataFrame, labels: np.ndarray, lane: np.ndarray):
+        labels = np.asarray(labels)
+        self.x = features["x_m"].to_numpy()
+        t = features["t_on"].to_numpy()
+        sensor = features["sensor"].to_numpy()
+        rows = np.flatnonzero(labels >= 0)
+        self.leader = np.full(labels.size, -1, dtype=np.int64)
+        order = rows[np.lexsort((t[rows], lane[rows], sensor[rows]))]
+        behind = (sensor[order][1:] == sensor[order][:-1]) & (lane[order][1:] == lane[order][:-1])
+        self.leader[order[1:][behind]] = labels[order[:-1][behind]]
+        path = rows[np.lexsort((t[rows], self.x[rows], labels[rows]))]
+        self._track, self._px, self._pt = labels[path], self.x[path], t[path]
+        self._x0 = float(self.x.min(initial=0.0))
+        self._stride = float(self.x.max(initial=0.0)) - self._x0 + 1.0
+        self._key = self._track * self._stride + (self._px - self._x0)
+
+    def travel(self, source: np.ndarray, dx_m: np.ndarray) -> np.ndarray:
+        """Newell's travel time (s) over ``dx_m`` (m) from each source: its leader's from
+        ``x + δ`` to ``x + dx + δ`` (``δ`` = :data:`JAM_SPACING_M`); NaN where the source has
+        no leader or the leader's track does not span that."""
+        source, dx = np.asarray(source), np.asarray(dx_m, dtype=float)
+        lead, start = self.leader[source], self.x[source] + JAM_SPACING_M
+        tau = self.time_at(lead, start + dx) - self.time_at(lead, start)
+        return np.where(tau > 0, tau, np.nan)
+
+    def time_at(self, track: np.ndarray, x_m: np.ndarray) -> np.ndarray:
+        """When each ``track`` passes each position ``x_m`` (m), s; NaN outside its span."""
+        track, x_m = np.asarray(track), np.asarray(x_m, dtype=float)
+        n = self._key.size
+        if n == 0:
+            return np.full(x_m.shape, np.nan)
+        j = np.searchsorted(self._key, track * self._stride + (x_m - self._x0), side="left")
+        hi, lo = np.clip(j, 0, n - 1), np.clip(j - 1, 0, n - 1)
+        exact = (j < n) & (self._track[hi] == track) & (self._px[hi] == x_m)
+        inside = (j > 0) & (j < n) & (self._track[hi] == track) & (self._track[lo] == track)
+        span = np.maximum(self._px[hi] - self._px[lo], 1e-9)
+        frac = (x_m - self._px[lo]) / span
+        out = self._pt[lo] + frac * (self._pt[hi] - self._pt[lo])
+        return np.where(exact, self._pt[hi], np.where(inside, out, np.nan))
 
 
 def lane_filter(

@@ -1,0 +1,112 @@
+"""Track predictions: a follower's travel times from its leader's track (Newell)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import make_scene
+
+from flowtrack.costs import LinkModel
+from flowtrack.features import detection_features
+from flowtrack.layout import Layout
+from flowtrack.predictors import (
+    FOLLOW_CV,
+    FOLLOW_SD_S,
+    JAM_SPACING_M,
+    LeaderPaths,
+    TrackPredictor,
+)
+
+X = np.array([0.0, 15.0, 30.0, 45.0])
+
+
+def one_lane(rows):
+    """Sensors at ``X`` on the two lines of one lane; detections ``(x index, t_on)`` on
+    line 0, each of a car at 5 m/s."""
+    sensors = pd.DataFrame(
+        {
+            "sensor_id": [f"s{line}{k}" for line in (0, 1) for k in range(X.size)],
+            "x_m": np.tile(X, 2),
+            "y_m": np.repeat([0.0, 3.5], X.size),
+            "line": np.repeat([0, 1], X.size),
+        }
+    )
+    detections = pd.DataFrame(
+        {
+            "det_id": [f"d{i}" for i in range(len(rows))],
+            "sensor_id": [f"s0{k}" for k, _ in rows],
+            "t_on": [t for _, t in rows],
+            "t_off": [t + 1.3 for _, t in rows],
+            "strength_nT": 3000.0,
+            "side": np.int8(1),
+        }
+    )
+    layout = Layout.from_frame(sensors)
+    return layout, detection_features(detections, layout)
+
+
+def test_time_at_interpolates_along_each_track():
+    _, f = one_lane([(0, 0.0), (1, 3.0), (2, 33.0), (0, 2.0)])
+    paths = LeaderPaths(f, np.array([0, 0, 0, 1]), np.zeros(4, dtype=int))
+    got = paths.time_at(np.array([0, 0, 0, 0, 0, 1, 1]), np.array([0, 7.5, 15, 22.5, 31, 0, 1]))
+    np.testing.assert_allclose(got[:4], [0.0, 1.5, 3.0, 18.0])
+    assert np.isnan(got[4])  # beyond the track's last detection
+    assert got[5] == 2.0 and np.isnan(got[6])  # a one-detection track spans its point only
+
+
+def test_the_leader_is_the_track_before_at_the_same_sensor_and_lane():
+    _, f = one_lane([(0, 0.0), (0, 2.0), (0, 4.0), (1, 3.0)])
+    labels = np.array([7, 8, 9, 7])
+    paths = LeaderPaths(f, labels, np.array([0, 0, 1, 0]))
+    # The third detection is in another lane: it has no leader, nor is it one.
+    np.testing.assert_array_equal(paths.leader, [-1, 7, -1, -1])
+    untracked = LeaderPaths(f, np.array([7, -1, 8, 7]), np.zeros(4, dtype=int))
+    np.testing.assert_array_equal(untracked.leader, [-1, -1, 7, -1])
+
+
+def test_a_slow_follower_stops_where_its_leader_stopped():
+    # The leader stops for 30 s between x = 15 and x = 30; the follower, 2 s behind at
+    # x = 0, is predicted to take what the leader took one jam spacing further on.
+    layout, f = one_lane([(0, 0.0), (1, 3.0), (2, 33.0), (3, 36.0), (0, 2.0)])
+    labels = np.array([0, 0, 0, 0, 1])
+    model = LinkModel()
+    speed = np.full(len(f), 5.0)
+    predictor = TrackPredictor(f, layout, model, labels, speed_mps=speed)
+    assert predictor.speed_mps[4] < model.follow_speed_mps
+    mean, var = predictor.travel(np.array([4, 4]), np.array([15.0, 30.0]))
+    t_lead = np.interp(X + JAM_SPACING_M, X, [0.0, 3.0, 33.0, 36.0])
+    expected = np.array([t_lead[1] - t_lead[0], t_lead[2] - t_lead[0]])
+    np.testing.assert_allclose(mean, expected)
+    np.testing.assert_allclose(var, FOLLOW_SD_S**2 + (FOLLOW_CV * expected) ** 2)
+    # Beyond the leader's last detection, and for the leader itself: the own prediction.
+    own = TrackPredictor(f, layout, model, np.array([0, 0, 0, 0, -1]), speed_mps=speed)
+    far = predictor.travel(np.array([4, 0]), np.array([45.0, 15.0]))
+    alone = own.travel(np.array([4, 0]), np.array([45.0, 15.0]))
+    np.testing.assert_allclose(far, alone)
+
+
+@pytest.mark.parametrize("speed_mps, follow_speed_mps", [(5.0, 15.0), (25.0, 15.0), (5.0, 0.0)])
+def test_followers_use_the_leader_only_in_congested_traffic(speed_mps, follow_speed_mps):
+    sensors, detections, truth = make_scene(
+        1, n_lanes=1, speed_mps=speed_mps, speed_spread=0.0, n_false=0, p_miss=0.0
+    )
+    layout = Layout.from_frame(sensors)
+    f = detection_features(detections, layout)
+    model = LinkModel(follow_speed_mps=follow_speed_mps)
+    predictor = TrackPredictor(f, layout, model, truth)
+    follows = predictor._follows(np.arange(len(f)))
+    assert follows.any() == (speed_mps < follow_speed_mps)
+    rows = np.flatnonzero(f["x_m"].to_numpy() < 100.0)
+    mean, var = predictor.travel(rows, np.full(rows.size, 15.0))
+    if follows.any():
+        # Every car drives at the same speed: its leader's travel time is its own.
+        lead = follows[rows]
+        np.testing.assert_allclose(mean[lead], 15.0 / speed_mps, atol=0.05)
+        np.testing.assert_allclose(var[lead], FOLLOW_SD_S**2 + (FOLLOW_CV * mean[lead]) ** 2)
+    else:
+        alone = TrackPredictor(f, layout, model, truth, follow=False).travel(
+            rows, np.full(rows.size, 15.0)
+        )
+        np.testing.assert_array_equal(mean, alone[0])
+        np.testing.assert_array_equal(var, alone[1])
