@@ -22,7 +22,7 @@ VARIANTS = {
     "flow-4pass": ("flow", {"n_passes": 4}),
     "flow-one-offset": ("flow", {"clock_memory": None}),
     "flow-no-exchanges": ("flow", {"exchanges": False}),
-    "flow-no-follow": ("flow", {"model": {"follow_speed_mps": 0.0}}),
+    "flow-follow": ("flow", {"model": {"follow_speed_mps": 15.0}}),
     "flow-break-1e-4": ("flow", {"model": {"p_break": 1e-4}}),
     "flow-break-1e-2": ("flow", {"model": {"p_break": 1e-2}}),
     "km-break-1e-3": ("km", {"model": {"p_break": 1e-3}}),
@@ -34,8 +34,8 @@ prior) differs; ``flow-1pass``, ``flow-2pass`` and ``flow-4pass`` are the flow w
 numbers of re-weighting sweeps than its three, to show what each buys; ``flow-one-offset``
 the flow with one clock offset per sensor (no moving offsets, :mod:`flowtrack.clocks`);
 ``flow-no-exchanges`` the flow without the tail exchanges in its last sweep
-(:mod:`flowtrack.exchanges`); ``flow-no-follow`` the flow with no vehicle predicted from its
-leader's track (``LinkModel.follow_speed_mps`` 0, :mod:`flowtrack.predictors`);
+(:mod:`flowtrack.exchanges`); ``flow-follow`` the flow with slow vehicles predicted from their
+leaders' tracks (``LinkModel.follow_speed_mps`` 15 m/s, :mod:`flowtrack.predictors`);
 ``flow-break-*`` and ``km-break-*`` a method with another break
 prior (``LinkModel.p_break``; the flow's default is 1e-3, KM's
 :data:`flowtrack.km.KM_P_BREAK`), a ``model`` dict being the :class:`LinkModel` defaults

@@ -9,9 +9,9 @@ the paper's road, 5 min, seeds 1–3, default faults). Three measurements:
 
 ``oracle``
     Each case is tracked by :class:`flowtrack.flow.FlowTracker` (one window over the case,
-    the default sweeps), and by the same with ``LinkModel.follow_speed_mps`` 0 (no vehicle
-    predicted from its leader's track), then once more on the same clock-corrected
-    detections with one pass costed from the *truth*: a
+    the default sweeps), and by the same with slow vehicles predicted from their leaders'
+    tracks (``LinkModel.follow_speed_mps`` = :data:`FOLLOW_SPEED_MPS`). Then once more, on
+    the default's clock-corrected detections, with one pass costed from the *truth*: a
     :class:`flowtrack.predictors.TrackPredictor` made from the truth vehicles' own
     detections (kind ``vehicle``), so every link's source has the state that perfect earlier
     decisions would give it; without following (its own state only), and with (its leader's
@@ -60,6 +60,8 @@ SPEED_BINS = (0.0, 1.0, 2.0, 5.0, 10.0)
 """True mean speeds (m/s) of the ``queue`` measurement's hops, bin edges."""
 JAM_GAP_M = 2.0
 """The simulator's IDM jam gap ``s0`` for every class (m): jam spacing = length + s0."""
+FOLLOW_SPEED_MPS = 15.0
+"""``LinkModel.follow_speed_mps`` of the runs with following (the ``flow-follow`` variant's)."""
 NEWELL_SD_S, NEWELL_CV = 0.5, 0.1
 """Spread claimed for a Newell travel time: 0.5 s ⊕ 10 % of it (a choice of this benchmark,
 about the errors ``queue`` measures in slow traffic)."""
@@ -94,31 +96,31 @@ def scores(detections, sensors, layout, truth, features, labels, satellite) -> d
 
 
 def oracle_run(folder: Path):
-    """The default FlowTracker, the same without following, and the truth-costed passes on
-    the default's features (see the module docstring)."""
+    """The default FlowTracker, the same with following, and the truth-costed passes on the
+    default's features (see the module docstring)."""
     from flowtrack.costs import LinkModel
     from flowtrack.features import local_speed
     from flowtrack.flow import FlowTracker, solve_passes
     from flowtrack.predictors import TrackPredictor
 
     sensors, detections, truth, layout = load(folder)
-    model = LinkModel()
+    model, follower = LinkModel(), LinkModel(follow_speed_mps=FOLLOW_SPEED_MPS)
     tracker = FlowTracker(model=model).fit(detections, sensors)
-    alone = FlowTracker(model=LinkModel(follow_speed_mps=0.0)).fit(detections, sensors)
+    following_flow = FlowTracker(model=follower).fit(detections, sensors)
     features = tracker.features_
     labels = truth_labels(detections, truth)
     speed = local_speed(features, v_min_mps=model.v_min_mps, v_max_mps=model.v_max_mps)
-    own = TrackPredictor(features, layout, model, labels, speed_mps=speed, follow=False)
-    following = TrackPredictor(features, layout, model, labels, speed_mps=speed)
+    own = TrackPredictor(features, layout, model, labels, speed_mps=speed)
+    following = TrackPredictor(features, layout, follower, labels, speed_mps=speed)
     newell = NewellTimes(own, features, detections, truth, labels)
     args = (detections, sensors, layout, truth, features)
     rows = {
         "flow": scores(*args, tracker.labels_, tracker.satellite_),
-        "flow, no following": scores(*args, alone.labels_, alone.satellite_),
+        "flow, following": scores(*args, following_flow.labels_, following_flow.satellite_),
     }
     passes = {
         "truth-costed pass, no following": own,
-        "truth-costed pass": following,
+        "truth-costed pass, following": following,
         "truth-costed pass, Newell times": newell,
     }
     for name, predictor in passes.items():

@@ -29,6 +29,8 @@ Usage::
     PYTHONPATH=src nice python benchmarks/bench_windows.py --only hour --jobs 1 2
     PYTHONPATH=src nice python benchmarks/bench_windows.py --only shift --p-break 1e-4 \
         -o benchmarks/results/bench_windows_shift_break.json
+    PYTHONPATH=src nice python benchmarks/bench_windows.py --only shift --follow-speed 15 \
+        -o benchmarks/results/bench_windows_shift_follow.json
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ import resource
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -201,9 +204,12 @@ def run_scaling(folder: str, size: float) -> dict:
     }
 
 
-def run_shift(folder: str, n_passes: int, p_break: float | None = None) -> dict:
+def run_shift(
+    folder: str, n_passes: int, p_break: float | None = None, follow_speed: float | None = None
+) -> dict:
     """Two grids half a window apart, and one window over everything; ``p_break`` another
-    break prior than the flow's (``LinkModel.p_break``)."""
+    break prior than the flow's (``LinkModel.p_break``), ``follow_speed`` another
+    ``LinkModel.follow_speed_mps``."""
     from flowtrack import io
     from flowtrack.costs import LinkModel
     from flowtrack.windows import WINDOW_S, WindowedFlowTracker, assignment_changes
@@ -211,7 +217,11 @@ def run_shift(folder: str, n_passes: int, p_break: float | None = None) -> dict:
     sensors = io.read_sensors(Path(folder) / "sensors.csv")
     detections = io.read_detections(Path(folder) / "detections.csv", sensors)
     t = detections["t_on"].to_numpy()
-    model = LinkModel() if p_break is None else LinkModel(p_break=p_break)
+    model = LinkModel()
+    if p_break is not None:
+        model = replace(model, p_break=p_break)
+    if follow_speed is not None:
+        model = replace(model, follow_speed_mps=follow_speed)
     base = WindowedFlowTracker(model=model, n_passes=n_passes).fit(detections, sensors)
     shifted = WindowedFlowTracker(
         model=model, n_passes=n_passes, origin_s=float(t.min()) + WINDOW_S / 2
@@ -227,6 +237,7 @@ def run_shift(folder: str, n_passes: int, p_break: float | None = None) -> dict:
         "case": Path(folder).name,
         "n_passes": n_passes,
         "p_break": model.p_break,
+        "follow_speed_mps": model.follow_speed_mps,
         "detections": len(detections),
         "windows": len(base.windows_),
         "shift_changed": changed(base, shifted),
@@ -255,6 +266,11 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--p-break", type=float, help="the grid shift with this break prior (LinkModel.p_break)"
     )
+    parser.add_argument(
+        "--follow-speed",
+        type=float,
+        help="the grid shift with this LinkModel.follow_speed_mps (m/s; following its leader)",
+    )
     parser.add_argument("--one", nargs="+", help=argparse.SUPPRESS)
     parser.add_argument("-o", "--output", type=Path, default=RESULTS_DIR / "bench_windows.json")
     args = parser.parse_args(argv)
@@ -267,7 +283,8 @@ def main(argv=None) -> int:
         elif kind == "scaling":
             row = run_scaling(rest[0], float(rest[1]))
         else:
-            row = run_shift(rest[0], int(rest[1]), None if rest[2] == "-" else float(rest[2]))
+            p_break, follow = (None if v == "-" else float(v) for v in rest[2:4])
+            row = run_shift(rest[0], int(rest[1]), p_break, follow)
         print(json.dumps(row))
         return 0
 
@@ -339,7 +356,9 @@ def main(argv=None) -> int:
         rows = []
         for n_passes in (1, 3):
             p_break = "-" if args.p_break is None else args.p_break
-            row = _child("shift", ensure_case(args.data, "stopgo-10min"), n_passes, p_break)
+            follow = "-" if args.follow_speed is None else args.follow_speed
+            case = ensure_case(args.data, "stopgo-10min")
+            row = _child("shift", case, n_passes, p_break, follow)
             rows.append(row)
             print(
                 f"grid shift on {row['case']} ({row['detections']} det, {row['windows']} "

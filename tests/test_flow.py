@@ -123,8 +123,8 @@ def test_track_predictor_reuses_unchanged_tracks_exactly():
 
 @pytest.mark.parametrize("speed_mps", [25.0, 5.0])
 def test_a_build_that_reuses_unchanged_links_gives_the_same_graph(speed_mps):
-    # At 5 m/s the followers are predicted from their leaders' tracks: a follower of the
-    # changed track has new links though its own track is the same.
+    # At 5 m/s the followers are predicted from their leaders' tracks (at 15 m/s and below):
+    # a follower of the changed track has new links though its own track is the same.
     from flowtrack.graph import build_graph, build_graph_links
     from flowtrack.predictors import TrackPredictor
 
@@ -134,8 +134,9 @@ def test_a_build_that_reuses_unchanged_links_gives_the_same_graph(speed_mps):
     changed = truth.copy()
     v = np.flatnonzero(truth == 2)
     changed[v[v.size // 2 :]] = 100  # one vehicle's track cut in two
-    first = TrackPredictor(f, layout, LinkModel(), truth)
-    second = TrackPredictor(f, layout, LinkModel(), changed, previous=first)
+    model = LinkModel(follow_speed_mps=15.0)
+    first = TrackPredictor(f, layout, model, truth)
+    second = TrackPredictor(f, layout, model, changed, previous=first)
     same = second.same_as_previous
     assert same.any() and not same.all() and not same[truth == 2].any()
     _, links = build_graph_links(detections, layout, predictor=first, features=f)

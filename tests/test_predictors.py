@@ -70,7 +70,7 @@ def test_a_slow_follower_stops_where_its_leader_stopped():
     # x = 0, is predicted to take what the leader took one jam spacing further on.
     layout, f = one_lane([(0, 0.0), (1, 3.0), (2, 33.0), (3, 36.0), (0, 2.0)])
     labels = np.array([0, 0, 0, 0, 1])
-    model = LinkModel()
+    model = LinkModel(follow_speed_mps=15.0)
     speed = np.full(len(f), 5.0)
     predictor = TrackPredictor(f, layout, model, labels, speed_mps=speed)
     assert predictor.speed_mps[4] < model.follow_speed_mps

@@ -87,7 +87,11 @@ class TrackPredictor:
     over their alternatives; the lane too (:func:`lane_filter`). The Kalman prior of a
     track's first detection is its occupancy-speed prior with a wide variance; the first few
     links of a track are therefore scored about as loosely as the bare-detection prior
-    scores them.
+    scores them. A follower's prediction reads its leader's track beyond the source's time
+    (the leader passed there first), never the follower's own later links; but it ties the
+    tracks of a queue together: a leader's track that changes changes its followers'
+    predictions, so the result moves more with the previous solution (with the window grid:
+    see :mod:`flowtrack.windows`).
     """
 
     def __init__(
