@@ -10,7 +10,7 @@ the paper's road, 5 min, seeds 1–3, default faults). Three measurements:
 ``oracle``
     Each case is tracked by :class:`flowtrack.flow.FlowTracker` (one window over the case,
     the default sweeps), and by the same with slow vehicles predicted from their leaders'
-    tracks (``LinkModel.follow_speed_mps`` = :data:`FOLLOW_SPEED_MPS`). Then once more, on
+    tracks (``LinkModel.follow_speed_mps`` = ``predictors.FOLLOW_SPEED_MPS``). Then once more, on
     the default's clock-corrected detections, with one pass costed from the *truth*: a
     :class:`flowtrack.predictors.TrackPredictor` made from the truth vehicles' own
     detections (kind ``vehicle``), so every link's source has the state that perfect earlier
@@ -60,8 +60,6 @@ SPEED_BINS = (0.0, 1.0, 2.0, 5.0, 10.0)
 """True mean speeds (m/s) of the ``queue`` measurement's hops, bin edges."""
 JAM_GAP_M = 2.0
 """The simulator's IDM jam gap ``s0`` for every class (m): jam spacing = length + s0."""
-FOLLOW_SPEED_MPS = 15.0
-"""``LinkModel.follow_speed_mps`` of the runs with following (the ``flow-follow`` variant's)."""
 NEWELL_SD_S, NEWELL_CV = 0.5, 0.1
 """Spread claimed for a Newell travel time: 0.5 s ⊕ 10 % of it (a choice of this benchmark,
 about the errors ``queue`` measures in slow traffic)."""
@@ -101,7 +99,7 @@ def oracle_run(folder: Path):
     from flowtrack.costs import LinkModel
     from flowtrack.features import local_speed
     from flowtrack.flow import FlowTracker, solve_passes
-    from flowtrack.predictors import TrackPredictor
+    from flowtrack.predictors import FOLLOW_SPEED_MPS, TrackPredictor
 
     sensors, detections, truth, layout = load(folder)
     model, follower = LinkModel(), LinkModel(follow_speed_mps=FOLLOW_SPEED_MPS)

@@ -16,6 +16,7 @@ from flowtrack.costs import LinkModel
 from flowtrack.flow import FlowTracker
 from flowtrack.graph import EdgeKind, build_graph
 from flowtrack.layout import Layout
+from flowtrack.predictors import FOLLOW_SPEED_MPS
 from flowtrack.simulate import simulate
 from flowtrack.solvers import solve_flow
 from flowtrack.windows import WindowedFlowTracker, _share, assignment_changes, window_grid
@@ -332,6 +333,7 @@ def test_cli_solve_flow_is_the_windowed_tracker(case_files, tmp_path, capsys):
         (["--clock-memory", "-1"], "--clock-memory must be a number of vehicles >= 0"),
         (["--method", "km", "--clock-memory", "21"], "--clock-memory: only for --method flow"),
         (["--method", "lp", "--no-exchanges"], "--no-exchanges: only for --method flow"),
+        (["--method", "km", "--follow"], "--follow: only for --method flow"),
     ],
 )
 def test_cli_solve_rejects_bad_options(case_files, tmp_path, capsys, extra, message):
@@ -357,3 +359,6 @@ def test_cli_clock_memory_reaches_the_tracker():
     assert "clock_memory" not in options()
     assert options("--no-exchanges")["exchanges"] is False
     assert "exchanges" not in options()
+    assert options("--follow")["model"].follow_speed_mps == FOLLOW_SPEED_MPS > 0
+    assert "model" not in options()  # the default LinkModel: following off
+    assert LinkModel().follow_speed_mps == 0

@@ -122,6 +122,8 @@ def _cmd_simulate(args) -> int:
 def _solve_options(args) -> dict:
     """The chosen method's estimator parameters from the command line."""
     from flowtrack import units
+    from flowtrack.costs import LinkModel
+    from flowtrack.predictors import FOLLOW_SPEED_MPS
 
     flow_only = {
         "--window": args.window,
@@ -129,6 +131,7 @@ def _solve_options(args) -> dict:
         "--jobs": args.jobs,
         "--clock-memory": args.clock_memory,
         "--no-exchanges": args.no_exchanges or None,
+        "--follow": args.follow or None,
     }
     if args.method != "flow":
         given = [name for name, value in flow_only.items() if value is not None]
@@ -162,6 +165,7 @@ def _solve_options(args) -> dict:
         "n_jobs": args.jobs or 1,
         **({} if args.clock_memory is None else {"clock_memory": args.clock_memory or None}),
         **({"exchanges": False} if args.no_exchanges else {}),
+        **({"model": LinkModel(follow_speed_mps=FOLLOW_SPEED_MPS)} if args.follow else {}),
     }
 
 
@@ -407,6 +411,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="flow: skip the tail exchanges between tracks in the last sweep "
         "(flowtrack.exchanges): 10-18 %% faster on the benchmark hour, less accurate beside "
         "side-by-side traffic",
+    )
+    p.add_argument(
+        "--follow",
+        action="store_true",
+        help="flow: predict vehicles slower than 15 m/s from the track of the vehicle ahead "
+        "(Newell's car-following model, LinkModel.follow_speed_mps): more accurate on the "
+        "simulator's stop-and-go, less on real NGSIM traffic, and the result moves more "
+        "with the window grid (benchmarks/README.md); off by default",
     )
     p.add_argument(
         "--motion",

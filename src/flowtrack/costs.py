@@ -191,11 +191,10 @@ class LinkModel:
         Below this speed a tracked vehicle with a leader is predicted to follow it, m/s:
         when the re-weighting costs links from tracks
         (:class:`flowtrack.predictors.TrackPredictor`), its travel times are its leader's
-        one jam spacing further on (Newell's car-following model). Default 0: off. At 15 m/s
-        (variant ``flow-follow`` of the benchmarks; chosen among 10, 15, 20 and 45 on
-        ``bench_accuracy``'s ``stopgo`` cases, seeds 1–3, ad hoc) it gains on the
-        simulator's stop-and-go and loses on real NGSIM traffic (``benchmarks/README.md``),
-        and the result moves more with the window grid.
+        one jam spacing further on (Newell's car-following model). Default 0: off. At
+        :data:`flowtrack.predictors.FOLLOW_SPEED_MPS` (15 m/s; ``flowtrack solve --follow``)
+        it gains on the simulator's stop-and-go and loses on real NGSIM traffic
+        (``benchmarks/README.md``), and the result moves more with the window grid.
     v_min_mps, v_max_mps : float
         Feasible speeds, m/s (0.3–45): links implying other speeds are not considered.
     """
