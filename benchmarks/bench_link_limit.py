@@ -2,7 +2,7 @@
 
 Run from the repository root::
 
-    PYTHONPATH=src nice python benchmarks/bench_link_limit.py      # ~12 min
+    PYTHONPATH=src nice python benchmarks/bench_link_limit.py      # ~5 min
 
 Cases: those of ``bench_accuracy.py`` (the simulator's ``free``, ``dense`` and ``stopgo`` on
 the paper's road, 5 min, seeds 1–3, default faults). Three measurements:

@@ -90,7 +90,11 @@ default three. The sweeps do not converge: on the test's case 16 % and then 12 %
 detections change track from one sweep to the next (``sweeps_``; the command is in the
 README), so a fourth sweep changes the result again; it does not improve it (IDF1 0.9949 /
 0.9942 / 0.8174 against 0.9956 / 0.9946 / 0.8173 on ``free`` / ``dense`` / ``stopgo``,
-variant ``flow-4pass`` in ``bench_accuracy_passes.json``).
+variant ``flow-4pass`` in ``bench_accuracy_passes.json``). Predicting slow vehicles from
+their leaders' tracks (``LinkModel.follow_speed_mps``) ties a queue's tracks together, so a
+track that differs between two grids changes its followers' costs in the next sweep: the
+10-min case's shift is then 0.41 %, 0.69 % from one window over everything
+(``bench_windows_shift_follow.json``).
 
 Parallel windows. With ``n_jobs = 2`` a forked worker solves the second half of the grid
 speculatively, starting with nothing carried, while this process solves the first half. The
