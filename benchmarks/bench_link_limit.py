@@ -116,16 +116,11 @@ def oracle_run(folder: Path):
         "flow": scores(*args, tracker.labels_, tracker.satellite_),
         "flow, following": scores(*args, following_flow.labels_, following_flow.satellite_),
     }
-    passes = {
-        "truth-costed pass, no following": own,
-        "truth-costed pass, following": following,
-        "truth-costed pass, Newell times": newell,
-    }
-    for name, predictor in passes.items():
+    first = solve_passes(features, layout, model, n_passes=1, predictor=own)
+    rows["truth-costed pass, no following"] = scores(*args, first.labels, first.satellite)
+    for name, predictor in (("following", following), ("Newell times", newell)):
         found = solve_passes(features, layout, model, n_passes=1, predictor=predictor)
-        rows[name] = scores(*args, found.labels, found.satellite)
-        if predictor is own:
-            first = found
+        rows[f"truth-costed pass, {name}"] = scores(*args, found.labels, found.satellite)
     return rows, (model, features, own, labels, first)
 
 
@@ -133,7 +128,10 @@ class NewellTimes:
     """A :class:`flowtrack.graph.LinkPredictor`: ``predictor``'s, except that the travel
     time from a detection whose truth vehicle has a leader (:func:`leaders`) over ``dx`` is
     the leader's true one between ``x + δ`` and ``x + dx + δ`` (``δ`` its jam spacing), with
-    spread :data:`NEWELL_SD_S` ⊕ :data:`NEWELL_CV`."""
+    spread :data:`NEWELL_SD_S` ⊕ :data:`NEWELL_CV`, at every speed. Unlike the tracker's
+    own following (:meth:`flowtrack.predictors.TrackPredictor.travel`) it reads the truth,
+    not a labelling, hence its own thresholds: the bound it gives is for the prediction, not
+    for that implementation."""
 
     def __init__(self, predictor, features, detections, truth, truth_label):
         self.predictor, self.speed_mps = predictor, predictor.speed_mps
@@ -230,6 +228,8 @@ def leaders(trajectories: pd.DataFrame, vehicle: np.ndarray, t: np.ndarray) -> n
     """The nearest vehicle ahead in the same lane of each ``vehicle`` at the second nearest
     ``t`` ("" where none)."""
     frame = trajectories.assign(second=trajectories["t"].round().astype(np.int64))
+    # One sample per vehicle and second, whatever the trajectories' sampling.
+    frame = frame.drop_duplicates(["second", "vehicle_id"])
     frame = frame.sort_values(["second", "lane", "x_m"], kind="stable")
     ahead = frame["vehicle_id"].shift(-1)
     same = (frame["second"].shift(-1) == frame["second"]) & (

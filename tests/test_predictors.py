@@ -56,13 +56,36 @@ def test_time_at_interpolates_along_each_track():
 
 
 def test_the_leader_is_the_track_before_at_the_same_sensor_and_lane():
-    _, f = one_lane([(0, 0.0), (0, 2.0), (0, 4.0), (1, 3.0)])
-    labels = np.array([7, 8, 9, 7])
-    paths = LeaderPaths(f, labels, np.array([0, 0, 1, 0]))
-    # The third detection is in another lane: it has no leader, nor is it one.
-    np.testing.assert_array_equal(paths.leader, [-1, 7, -1, -1])
+    _, f = one_lane([(0, 0.0), (0, 2.0), (0, 4.0), (1, 3.0), (0, 5.0)])
+    labels = np.array([7, 8, 9, 7, 6])
+    paths = LeaderPaths(f, labels, np.array([0, 1, 0, 0, 1]))
+    # Lane 0 at the first sensor: 7 then 9, with 8 of lane 1 between them in time; lane 1:
+    # 8 then 6. The second sensor's one detection has no one before it.
+    np.testing.assert_array_equal(paths.leader, [-1, -1, 7, -1, 8])
     untracked = LeaderPaths(f, np.array([7, -1, 8, 7]), np.zeros(4, dtype=int))
     np.testing.assert_array_equal(untracked.leader, [-1, -1, 7, -1])
+
+
+def test_no_tracks_no_leaders():
+    _, f = one_lane([(0, 0.0), (1, 3.0)])
+    paths = LeaderPaths(f, np.array([-1, -1]), np.zeros(2, dtype=int))
+    np.testing.assert_array_equal(paths.leader, [-1, -1])
+    assert np.isnan(paths.time_at(np.array([0]), np.array([0.0]))).all()
+    assert np.isnan(paths.travel(np.array([0, 1]), np.array([15.0, 15.0]))).all()
+
+
+def test_a_follower_whose_leader_left_is_predicted_again():
+    # The leader's track is gone from the second labelling: the follower's own track is the
+    # same, but its prediction is not, so its links must not be taken over.
+    layout, f = one_lane([(0, 0.0), (1, 3.0), (2, 33.0), (3, 36.0), (0, 2.0), (1, 5.0)])
+    model = LinkModel(follow_speed_mps=15.0)
+    speed = np.full(len(f), 5.0)
+    first = TrackPredictor(f, layout, model, np.array([0, 0, 0, 0, 1, 1]), speed_mps=speed)
+    labels = np.array([-1, -1, -1, -1, 1, 1])
+    second = TrackPredictor(f, layout, model, labels, speed_mps=speed, previous=first)
+    rows, dx = np.array([4, 5]), np.full(2, 15.0)
+    assert not np.allclose(first.travel(rows, dx)[0], second.travel(rows, dx)[0])
+    assert not second.same_as_previous[rows].any()
 
 
 def test_a_slow_follower_stops_where_its_leader_stopped():

@@ -205,8 +205,8 @@ def test_grid_shift_changes_few_assignments_on_stopgo(
     # The issue's 0.5 %, with one sweep (0.22 % here; 0.26 % from one window over
     # everything) and with the default three (0.38 %; 0.52 %; 1.10 % and 1.11 % when the
     # passes ran inside each window, re-costed from the window's own tracks). With followers
-    # predicted from their leaders' tracks (LinkModel.follow_speed_mps 15 m/s) 1.46 % and
-    # 1.02 %: a track that differs changes its followers' predictions.
+    # predicted from their leaders' tracks (LinkModel.follow_speed_mps 15 m/s) 1.51 % and
+    # 1.24 %: a track that differs changes its followers' predictions.
     sensors, detections, _ = stopgo
     t = detections["t_on"].to_numpy()
     model = LinkModel(follow_speed_mps=follow_speed_mps)
@@ -280,13 +280,17 @@ def test_two_processes_give_the_sequential_result():
     assert two.windows_["build_s"].sum() == pytest.approx(two.sweeps_["build_s"][corrected].sum())
 
 
-def test_two_processes_on_stopgo(stopgo):
+@pytest.mark.parametrize("n_passes, follow_speed_mps", [(1, 0.0), (2, 15.0)])
+def test_two_processes_on_stopgo(stopgo, n_passes, follow_speed_mps):
+    # Two sweeps with following: the worker predicts followers from the sweep's predictor.
     sensors, detections, _ = stopgo
-    kw = {"window_s": 30.0, "overlap_s": 10.0, "n_passes": 1}
+    model = LinkModel(follow_speed_mps=follow_speed_mps)
+    kw = {"window_s": 30.0, "overlap_s": 10.0, "n_passes": n_passes, "model": model}
     one = WindowedFlowTracker(**kw).fit(detections, sensors)
     two = WindowedFlowTracker(n_jobs=2, **kw).fit(detections, sensors)
     # Whether or not the repair met the worker within these 5 minutes, the result is the same.
     assert np.array_equal(one.labels_, two.labels_)
+    assert np.array_equal(one.satellite_, two.satellite_)
 
 
 # --------------------------------------------------------------------------- flowtrack solve

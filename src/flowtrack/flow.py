@@ -228,8 +228,8 @@ def solve_passes(
             identity, fresh, labels = _identities(chain, carried, context)
         rows[-1]["exchanges"] = made
         rows[-1]["build_s"] += time.perf_counter() - start
-    # The satellites hang on the final tracks, predicted from themselves: not from leaders,
-    # whose tracks a window cuts at its end.
+    # The satellites hang on the final tracks, predicted from themselves (they read no travel
+    # times, so no leaders either).
     predictor = _track_predictor(around, layout, model, labels, prior, predictor, follow=False)
     scores = track_scores(graph, solution.flow, chain)
     scores.index = identity[scores.index.to_numpy()]

@@ -93,10 +93,15 @@ class TrackPredictor:
     track's first detection is its occupancy-speed prior with a wide variance; the first few
     links of a track are therefore scored about as loosely as the bare-detection prior
     scores them. A follower's prediction reads its leader's track beyond the source's time
-    (the leader passed there first), never the follower's own later links; but it ties the
-    tracks of a queue together: a leader's track that changes changes its followers'
-    predictions, so the result moves more with the previous solution (with the window grid:
-    see :mod:`flowtrack.windows`).
+    (the leader passed there first). In a correct labelling that is another vehicle's; where
+    the labelling swapped the two vehicles' tails, it may be the follower's own later
+    detections, which then confirm the swap. Following also ties the tracks of a queue
+    together: a leader's track that changes changes its followers' predictions, so the
+    result moves more with the previous solution (with the window grid: see
+    :mod:`flowtrack.windows`). The tail exchanges judge their tails by the tracks' own
+    states (:mod:`flowtrack.exchanges`, in steady traffic only), so between
+    :data:`STEADY_SPEED_MPS` and ``follow_speed_mps`` they judge by another model than the
+    graph's.
     """
 
     def __init__(
@@ -172,7 +177,7 @@ class TrackPredictor:
             if previous is not None:
                 self._lane_prob[same] = previous._lane_prob[same]
         self._line = features["line"].to_numpy()
-        if follow:
+        if follow and model.follow_speed_mps > 0:
             self._leaders = LeaderPaths(features, labels, self._lane_prob.argmax(axis=1))
         # A follower's prediction is its leader's track's: unchanged only if that is too.
         follows = self._follows(np.arange(n))
@@ -196,7 +201,7 @@ class TrackPredictor:
         where the leader's track does not span the hop, the own state's prediction (the local
         traffic speed's below :data:`STEADY_SPEED_MPS`).
         """
-        source = np.asarray(source)
+        source = np.atleast_1d(source)
         dx = np.broadcast_to(np.asarray(dx_m, dtype=float), source.shape)
         mean, var = self._prior.travel(source, dx)
         mean, var = mean.copy(), var.copy()
@@ -259,6 +264,14 @@ class LeaderPaths:
     among those whose tracks are in the same lane there (``lane``, e.g. each detection's most
     probable); −1 for the first. A track passes a position at the time linearly interpolated
     between its detections on either side (any line), in the road's ``(x, t)`` order.
+
+    Notes
+    -----
+    Only tracked detections count: where the vehicle ahead was missed at the sensor (or left
+    out), the leader is the one two ahead, moved by one jam spacing where Newell's model
+    would move it by two; and no headway bounds the leader (a follower may be predicted from
+    a vehicle a minute ahead). Compared with the truth trajectories, the leader so found is
+    the vehicle ahead less often on NGSIM than on the simulator (``benchmarks/README.md``).
     """
 
     def __init__(self, features: pd.DataFrame, labels: np.ndarray, lane: np.ndarray):
