@@ -31,3 +31,11 @@ def simulated_case(name: str, cache: Path = CACHE, **settings) -> Path:
         ) from exc
     simulate(**settings).write(folder)
     return folder
+
+
+def paper_case(scenario: str, seed: int, duration_s: float, cache: Path = CACHE) -> Path:
+    """Folder of the simulator's ``scenario`` on the paper's road (:data:`PAPER_ROAD`) for
+    ``duration_s`` seconds with ``seed``, default faults: the accuracy benchmarks' cases."""
+    name = f"{scenario}-{duration_s:g}s-seed{seed}-paper"
+    settings = {"scenario": scenario, "duration_s": duration_s, "seed": seed, **PAPER_ROAD}
+    return simulated_case(name, cache, **settings)

@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 
 import pandas as pd
-from _cases import CACHE, PAPER_ROAD, simulated_case
+from _cases import CACHE, PAPER_ROAD, paper_case
 from _results import RESULTS_DIR, command, machine, write_json
 from _scoring import COLUMNS, known_methods, print_table, score_case, summarise
 
@@ -51,10 +51,7 @@ def main(argv=None) -> int:
     rows = []
     for scenario in SCENARIOS:
         for seed in seeds:
-            name = f"{scenario}-{duration:g}s-seed{seed}-paper"
-            folder = simulated_case(
-                name, scenario=scenario, duration_s=duration, seed=seed, **PAPER_ROAD
-            )
+            folder = paper_case(scenario, seed, duration)
             for method in methods:
                 rows.append({"scenario": scenario, "seed": seed, **score_case(folder, method)})
                 print(", ".join(f"{k}={v}" for k, v in rows[-1].items()), flush=True)

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from _cases import PAPER_ROAD, simulated_case
+from _cases import PAPER_ROAD, paper_case
 from _results import RESULTS_DIR, command, machine, write_json
 
 SCENARIOS = ("free", "dense", "stopgo")
@@ -135,10 +135,7 @@ def main(argv=None) -> int:
     rows = []
     for scenario in SCENARIOS:
         for seed in seeds:
-            name = f"{scenario}-{args.duration:g}s-seed{seed}-paper"
-            folder = simulated_case(
-                name, scenario=scenario, duration_s=args.duration, seed=seed, **PAPER_ROAD
-            )
+            folder = paper_case(scenario, seed, args.duration)
             lost, kinds = lost_detections(folder)
             rows.append({"scenario": scenario, "seed": seed, **summarise_case(lost, kinds)})
             print(f"{scenario} seed {seed}: {len(lost)} of {int(kinds.sum())} lost", flush=True)
