@@ -38,6 +38,13 @@ the paper's road, 5 min, seeds 1–3, default faults). Three measurements:
     ``x₁`` and ``x₂`` is the leader's between ``x₁ + δ`` and ``x₂ + δ`` (the leader's true
     trajectory interpolated). The leader is the nearest vehicle ahead in the same lane at the
     second of the hop's start. Median and 90th percentile of the absolute errors.
+``leaders``
+    On the ``stopgo`` cases, and on NGSIM at 15 m (``bench_ngsim.py``'s cases, seeds 1–2,
+    when ``../shared`` holds the data): over the truth vehicles' detections whose speed is
+    below ``predictors.FOLLOW_SPEED_MPS``, the share that
+    :class:`flowtrack.predictors.LeaderPaths` (from the truth labels, each detection's most
+    probable lane) gives a leader, and the share of those whose leader is the true one (as
+    in ``queue``).
 
 Prints the tables and writes ``benchmarks/results/bench_link_limit.json``. Measures, never
 asserts.
@@ -47,12 +54,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from _cases import PAPER_ROAD, simulated_case
+from _cases import PAPER_ROAD, paper_case
 from _results import RESULTS_DIR, command, machine, write_json
+from bench_ngsim import NGSIM_FILE, ngsim_case
 
 SCENARIOS = ("free", "dense", "stopgo")
 TERMS = ("time", "lane", "occupancy", "strength", "merged", "total")
@@ -65,35 +74,48 @@ NEWELL_SD_S, NEWELL_CV = 0.5, 0.1
 about the errors ``queue`` measures in slow traffic)."""
 
 
-def load(folder: Path):
-    """Sensors, detections, truth and layout of a case."""
+@dataclass(frozen=True)
+class Case:
+    """A case read once: its tables, layout, each detection's truth vehicle (``names``)
+    and truth label (``labels``: the vehicle's number for detections of kind ``vehicle``,
+    −1 for every other)."""
+
+    sensors: pd.DataFrame
+    detections: pd.DataFrame
+    truth: object
+    layout: object
+    names: np.ndarray
+    labels: np.ndarray
+
+
+def load(folder: Path) -> Case:
+    """Read the case in ``folder``."""
     from flowtrack import io
     from flowtrack.layout import Layout
 
     sensors = io.read_sensors(folder / "sensors.csv")
     detections = io.read_detections(folder / "detections.csv", sensors)
-    return sensors, detections, io.read_truth(folder), Layout.from_frame(sensors)
-
-
-def truth_labels(detections: pd.DataFrame, truth) -> np.ndarray:
-    """Truth vehicle number of each detection of kind ``vehicle``, −1 for every other."""
+    truth = io.read_truth(folder)
     kind = detections[["det_id"]].merge(truth.detections, on="det_id", how="left")
     codes = pd.factorize(kind["vehicle_id"])[0]
-    return np.where(kind["kind"].to_numpy() == "vehicle", codes, -1)
+    labels = np.where(kind["kind"].to_numpy() == "vehicle", codes, -1)
+    layout = Layout.from_frame(sensors)
+    return Case(sensors, detections, truth, layout, kind["vehicle_id"].to_numpy(), labels)
 
 
-def scores(detections, sensors, layout, truth, features, labels, satellite) -> dict:
+def scores(case: Case, features, labels, satellite) -> dict:
     """IDF1 and track accuracy of a labelling (:func:`flowtrack.metrics.evaluate`)."""
     from flowtrack import io, metrics
     from flowtrack.tracks import build_result
 
-    result = build_result(detections, features, labels, layout.n_lanes, satellite=satellite)
-    plain = io.Truth(truth.detections, truth.vehicles, None)
-    s = metrics.evaluate(result, plain, sensors=sensors, detections=detections)
+    n_lanes = case.layout.n_lanes
+    result = build_result(case.detections, features, labels, n_lanes, satellite=satellite)
+    plain = io.Truth(case.truth.detections, case.truth.vehicles, None)
+    s = metrics.evaluate(result, plain, sensors=case.sensors, detections=case.detections)
     return {"idf1": s.idf1, "track_accuracy": s.track_accuracy}
 
 
-def oracle_run(folder: Path):
+def oracle_run(case: Case):
     """The default FlowTracker, the same with following, and the truth-costed passes on the
     default's features (see the module docstring)."""
     from flowtrack.costs import LinkModel
@@ -101,27 +123,26 @@ def oracle_run(folder: Path):
     from flowtrack.flow import FlowTracker, solve_passes
     from flowtrack.predictors import FOLLOW_SPEED_MPS, TrackPredictor
 
-    sensors, detections, truth, layout = load(folder)
     model, follower = LinkModel(), LinkModel(follow_speed_mps=FOLLOW_SPEED_MPS)
-    tracker = FlowTracker(model=model).fit(detections, sensors)
-    following_flow = FlowTracker(model=follower).fit(detections, sensors)
+    tracker = FlowTracker(model=model).fit(case.detections, case.sensors)
+    following_flow = FlowTracker(model=follower).fit(case.detections, case.sensors)
     features = tracker.features_
-    labels = truth_labels(detections, truth)
     speed = local_speed(features, v_min_mps=model.v_min_mps, v_max_mps=model.v_max_mps)
-    own = TrackPredictor(features, layout, model, labels, speed_mps=speed)
-    following = TrackPredictor(features, layout, follower, labels, speed_mps=speed)
-    newell = NewellTimes(own, features, detections, truth, labels)
-    args = (detections, sensors, layout, truth, features)
+    own = TrackPredictor(features, case.layout, model, case.labels, speed_mps=speed)
+    following = TrackPredictor(features, case.layout, follower, case.labels, speed_mps=speed)
+    newell = NewellTimes(own, features, case)
     rows = {
-        "flow": scores(*args, tracker.labels_, tracker.satellite_),
-        "flow, following": scores(*args, following_flow.labels_, following_flow.satellite_),
+        "flow": scores(case, features, tracker.labels_, tracker.satellite_),
+        "flow, following": scores(
+            case, features, following_flow.labels_, following_flow.satellite_
+        ),
     }
-    first = solve_passes(features, layout, model, n_passes=1, predictor=own)
-    rows["truth-costed pass, no following"] = scores(*args, first.labels, first.satellite)
+    first = solve_passes(features, case.layout, model, n_passes=1, predictor=own)
+    rows["truth-costed pass, no following"] = scores(case, features, first.labels, first.satellite)
     for name, predictor in (("following", following), ("Newell times", newell)):
-        found = solve_passes(features, layout, model, n_passes=1, predictor=predictor)
-        rows[f"truth-costed pass, {name}"] = scores(*args, found.labels, found.satellite)
-    return rows, (model, features, own, labels, first)
+        found = solve_passes(features, case.layout, model, n_passes=1, predictor=predictor)
+        rows[f"truth-costed pass, {name}"] = scores(case, features, found.labels, found.satellite)
+    return rows, (model, features, own, newell, first)
 
 
 class NewellTimes:
@@ -133,16 +154,15 @@ class NewellTimes:
     not a labelling, hence its own thresholds: the bound it gives is for the prediction, not
     for that implementation."""
 
-    def __init__(self, predictor, features, detections, truth, truth_label):
+    def __init__(self, predictor, features, case: Case):
         self.predictor, self.speed_mps = predictor, predictor.speed_mps
         self.x = features["x_m"].to_numpy()
-        names = detections[["det_id"]].merge(truth.detections, on="det_id", how="left")
-        own = np.flatnonzero(truth_label >= 0)
+        own = np.flatnonzero(case.labels >= 0)
         self.leader = np.full(self.x.size, "", dtype=object)
         t = features["t_on"].to_numpy()
-        self.leader[own] = leaders(truth.trajectories, names["vehicle_id"].to_numpy()[own], t[own])
-        self.spacing = truth.vehicles.set_index("vehicle_id")["length_m"] + JAM_GAP_M
-        self.paths = passing_times(truth.trajectories)
+        self.leader[own] = leaders(case.truth.trajectories, case.names[own], t[own])
+        self.spacing = case.truth.vehicles.set_index("vehicle_id")["length_m"] + JAM_GAP_M
+        self.paths = passing_times(case.truth.trajectories)
 
     def lane_prob(self, source):
         return self.predictor.lane_prob(source)
@@ -150,20 +170,28 @@ class NewellTimes:
     def signature(self, source, target, same_line):
         return self.predictor.signature(source, target, same_line)
 
+    def newell(self, source, dx_m) -> np.ndarray:
+        """The leader's true travel time (s) from ``x + δ`` to ``x + dx + δ``; NaN where the
+        source has no leader or the leader's trajectory does not span that."""
+        source = np.asarray(source)
+        dx = np.broadcast_to(np.asarray(dx_m, dtype=float), source.shape)
+        tau = np.full(source.size, np.nan)
+        lead = self.leader[source]
+        for leader in np.unique(lead[lead != ""]):
+            e = np.flatnonzero(lead == leader)
+            start = self.x[source[e]] + self.spacing[leader]
+            path = self.paths[leader]
+            tau[e] = time_at(path, start + dx[e]) - time_at(path, start)
+        return tau
+
     def travel(self, source, dx_m):
         source = np.asarray(source)
         dx = np.broadcast_to(np.asarray(dx_m, dtype=float), source.shape)
         mean, var = (v.copy() for v in self.predictor.travel(source, dx))
-        lead = self.leader[source]
-        use = (lead != "") & (dx > 1.0)
-        for leader in np.unique(lead[use]):
-            e = np.flatnonzero(use & (lead == leader))
-            start = self.x[source[e]] + self.spacing[leader]
-            path = self.paths[leader]
-            tau = time_at(path, start + dx[e]) - time_at(path, start)
-            ok = np.isfinite(tau)
-            e, tau = e[ok], np.maximum(tau[ok], 1e-3)
-            mean[e], var[e] = tau, NEWELL_SD_S**2 + (NEWELL_CV * tau) ** 2
+        tau = self.newell(source, dx)
+        e = np.flatnonzero(np.isfinite(tau) & (dx > 1.0))
+        tau = np.maximum(tau[e], 1e-3)
+        mean[e], var[e] = tau, NEWELL_SD_S**2 + (NEWELL_CV * tau) ** 2
         return mean, var
 
 
@@ -241,11 +269,9 @@ def leaders(trajectories: pd.DataFrame, vehicle: np.ndarray, t: np.ndarray) -> n
     return found["leader"].fillna("").to_numpy()
 
 
-def queue_table(folder: Path, model, features, predictor, truth_label) -> pd.DataFrame:
+def queue_table(case: Case, features, predictor, newell: NewellTimes) -> pd.DataFrame:
     """Arrival-time errors of the own-state and Newell predictions (module docstring)."""
-    _, detections, truth, _ = load(folder)
-    names = detections[["det_id"]].merge(truth.detections, on="det_id", how="left")
-    names = names["vehicle_id"].to_numpy()
+    truth_label = case.labels
     x, t = features["x_m"].to_numpy(), features["t_on"].to_numpy()
     line = features["line"].to_numpy()
     own = np.flatnonzero(truth_label >= 0)
@@ -257,21 +283,12 @@ def queue_table(folder: Path, model, features, predictor, truth_label) -> pd.Dat
     keep = (dx > 5.0) & (dx < 20.0) & (speed < SPEED_BINS[-1])
     a, b, dx, speed = a[keep], b[keep], dx[keep], speed[keep]
     mean, var = predictor.travel(a, dx)
-    lead = leaders(truth.trajectories, names[a], t[a])
-    length = truth.vehicles.set_index("vehicle_id")["length_m"]
-    paths = passing_times(truth.trajectories)
-    newell = np.full(a.size, np.nan)
-    for leader in np.unique(lead[lead != ""]):
-        e = np.flatnonzero(lead == leader)
-        shift = length[leader] + JAM_GAP_M
-        travel = time_at(paths[leader], x[b[e]] + shift) - time_at(paths[leader], x[a[e]] + shift)
-        newell[e] = t[b[e]] - t[a[e]] - travel
     return pd.DataFrame(
         {
             "speed_bin": pd.cut(speed, SPEED_BINS).astype(str),
             "own_error_s": np.abs(t[b] - t[a] - mean),
             "own_claimed_sd_s": np.sqrt(var),
-            "newell_error_s": np.abs(newell),
+            "newell_error_s": np.abs(t[b] - t[a] - newell.newell(a, dx)),
         }
     )
 
@@ -292,6 +309,33 @@ def summarise_queue(hops: pd.DataFrame) -> pd.DataFrame:
     )
 
 
+def leader_agreement(case: Case) -> dict:
+    """How often the tracker's leader (:class:`flowtrack.predictors.LeaderPaths`, made from
+    the truth labels) is the true one, over the detections that would follow it."""
+    from flowtrack.costs import LinkModel
+    from flowtrack.features import detection_features, local_speed
+    from flowtrack.predictors import FOLLOW_SPEED_MPS, LeaderPaths, TrackPredictor
+
+    features = detection_features(case.detections, case.layout)
+    model = LinkModel(follow_speed_mps=FOLLOW_SPEED_MPS)
+    speed = local_speed(features, v_min_mps=model.v_min_mps, v_max_mps=model.v_max_mps)
+    predictor = TrackPredictor(features, case.layout, model, case.labels, speed_mps=speed)
+    lane = predictor.lane_prob(np.arange(len(features))).argmax(axis=1)
+    found = LeaderPaths(features, case.labels, lane).leader
+    slow = np.flatnonzero((case.labels >= 0) & (predictor.speed_mps < FOLLOW_SPEED_MPS))
+    label_of = pd.Series(case.labels, index=case.names)
+    label_of = label_of[label_of >= 0].groupby(level=0).first()
+    t = features["t_on"].to_numpy()[slow]
+    true = pd.Series(leaders(case.truth.trajectories, case.names[slow], t)).map(label_of)
+    true = true.fillna(-1).to_numpy().astype(np.int64)
+    has = found[slow] >= 0
+    return {
+        "slow_detections": int(slow.size),
+        "with_leader": float(has.mean()) if slow.size else np.nan,
+        "leader_is_true": float(np.mean(found[slow][has] == true[has])) if has.any() else np.nan,
+    }
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", default="1,2,3", help="comma-separated simulator seeds")
@@ -299,21 +343,25 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=RESULTS_DIR / "bench_link_limit.json")
     args = parser.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")]
-    oracle, terms, hops = [], [], []
+    oracle, terms, hops, agreement = [], [], [], []
     for scenario in SCENARIOS:
         for seed in seeds:
-            name = f"{scenario}-{args.duration:g}s-seed{seed}-paper"
-            settings = {"scenario": scenario, "duration_s": args.duration, "seed": seed}
-            folder = simulated_case(name, **settings, **PAPER_ROAD)
-            rows, (model, features, predictor, labels, found) = oracle_run(folder)
+            case = load(paper_case(scenario, seed, args.duration))
+            rows, (model, features, own, newell, first) = oracle_run(case)
             for method, row in rows.items():
                 oracle.append({"scenario": scenario, "seed": seed, "method": method, **row})
-            term = term_table(model, features, predictor, labels, found)
+            term = term_table(model, features, own, case.labels, first)
             terms.append({"scenario": scenario, "seed": seed, **term})
             if scenario == "stopgo":
-                queue = queue_table(folder, model, features, predictor, labels)
-                hops.append(queue.assign(seed=seed))
-            print(f"{name}: {rows}", flush=True)
+                hops.append(queue_table(case, features, own, newell).assign(seed=seed))
+                agreement.append({"case": "stopgo", "seed": seed, **leader_agreement(case)})
+            print(f"{scenario} seed {seed}: {rows}", flush=True)
+    if NGSIM_FILE.exists():
+        for seed in (1, 2):
+            case = load(ngsim_case("15m", seed))
+            agreement.append({"case": "ngsim 15m", "seed": seed, **leader_agreement(case)})
+    else:
+        print(f"{NGSIM_FILE} is absent: no NGSIM leader agreement", flush=True)
     oracle = pd.DataFrame(oracle)
     terms = pd.DataFrame(terms)
     mean = oracle.groupby(["scenario", "method"], sort=False)[["idf1", "track_accuracy"]].mean()
@@ -325,6 +373,9 @@ def main(argv=None) -> int:
     queue = summarise_queue(pd.concat(hops, ignore_index=True))
     print("\nstopgo: arrival-time errors of slow true hops, own state against Newell")
     print(queue.to_string(float_format="{:.2f}".format))
+    agreement = pd.DataFrame(agreement)
+    print("\nThe tracker's leader against the true one (detections below following speed)")
+    print(agreement.to_string(float_format="{:.3f}".format))
     write_json(
         args.out,
         {
@@ -339,6 +390,7 @@ def main(argv=None) -> int:
             "terms_mean": shares.reset_index().to_dict(orient="records"),
             "terms_runs": terms.to_dict(orient="records"),
             "queue": queue.reset_index().to_dict(orient="records"),
+            "leader_agreement": agreement.to_dict(orient="records"),
         },
     )
     print(f"\nwrote {args.out}")
