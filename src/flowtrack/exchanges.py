@@ -28,8 +28,8 @@ Only a stretch of each track around the exchange is re-scored, to bound the work
 window, which start its state) and up to ``horizon`` from ``v`` (40 detections are 20
 cross-sections, 300 m at 15 m spacing). Exchanges are judged only in steady traffic
 (``min_speed_mps``): in queues a track's state says little about when its vehicle moves
-on, and judged there, exchanges lowered IDF1 on ``bench_accuracy``'s ``stopgo`` cases (an
-ad hoc run of an earlier release, by 0.007).
+on, and judged there, exchanges lowered IDF1 on ``bench_accuracy``'s ``stopgo`` cases in an
+ad hoc run of an earlier release (not kept).
 """
 
 from __future__ import annotations
@@ -44,11 +44,10 @@ from flowtrack.layout import Layout
 from flowtrack.predictors import STEADY_SPEED_MPS, TrackPredictor
 
 MAX_COST = 8.0
-"""Largest graph price (nats) of an exchange that is judged again. Chosen among 5, 8 and 12
-on ``bench_accuracy``'s ``free`` and ``dense`` cases in ad hoc runs of an earlier release
-(their figures are not kept: 8 was best on ``dense``, 5 and 8 alike on ``free``, 12 worst on
-``free``): dearer exchanges are won back by the re-scored stretch more often than they are
-right."""
+"""Largest graph price (nats) of an exchange that is judged again. Chosen ad hoc among 5, 8
+and 12 on ``bench_accuracy``'s ``free`` and ``dense`` cases of an earlier release (those runs
+are not kept): dearer exchanges are won back by the re-scored stretch more often than they
+are right."""
 
 HISTORY = 16
 """Chain detections before the exchange point that start a re-predicted track's state."""

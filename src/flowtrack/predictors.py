@@ -49,8 +49,8 @@ the ~2 m gap the simulator's IDM keeps, ``min_gap_m``). A GUESS for real traffic
 
 FOLLOW_SPEED_MPS = 15.0
 """The ``LinkModel.follow_speed_mps`` that turns following on (``flowtrack solve --follow``,
-the benchmarks' ``flow-follow``): chosen among 10, 15, 20 and 45 m/s on
-``bench_accuracy``'s ``stopgo`` cases, seeds 1–3 (ad hoc)."""
+the benchmarks' ``flow-follow``): chosen ad hoc on ``bench_accuracy``'s ``stopgo`` cases,
+seeds 1–3, among 10, 15, 20 and 45 m/s (those runs are not kept)."""
 
 FOLLOW_SD_S, FOLLOW_CV = 1.0, 0.2
 """Spread of a travel time predicted from the leader's track: ``1 s ⊕ 20 %`` of it. With the
