@@ -2,10 +2,11 @@
 
 Run from the repository root::
 
-    PYTHONPATH=src nice python benchmarks/bench_link_limit.py      # ~5 min
+    PYTHONPATH=src nice python benchmarks/bench_link_limit.py      # ~8 min
 
 Cases: those of ``bench_accuracy.py`` (the simulator's ``free``, ``dense`` and ``stopgo`` on
-the paper's road, 5 min, seeds 1–3, default faults). Three measurements:
+the paper's road, 5 min, seeds 1–3, default faults), and NGSIM at 15 m (``bench_ngsim.py``'s
+case ``15m``, fault seeds 1–2) when ``../shared`` holds the data. Four measurements:
 
 ``oracle``
     Each case is tracked by :class:`flowtrack.flow.FlowTracker` (one window over the case,
@@ -28,23 +29,25 @@ the paper's road, 5 min, seeds 1–3, default faults). Three measurements:
     :func:`flowtrack.costs.link_loglik`: the share of those hops on which the term scores the
     wrong link higher, and the median difference (wrong − true, nats).
 ``queue``
-    On the ``stopgo`` cases, the true hops of a vehicle from one sensor to the next on the
-    same line (5–20 m apart) at a true mean speed below 10 m/s: the error (s) of the arrival
-    time at the second sensor predicted by (a) the truth-made track predictor without
-    following (the vehicle's own filtered state), with the spread it claims,
-    and (b) Newell's car-following model with the vehicle's true leader: the follower's
+    On the ``stopgo`` and NGSIM cases, the true hops of a vehicle from one sensor to the next
+    on the same line (5–20 m apart) at a true mean speed below 15 m/s: the error (s) of the
+    arrival time at the second sensor predicted by (a) the truth-made track predictor
+    without following (the vehicle's own filtered state), with the spread it claims; (b)
+    the same with following, on the hops its leader's track predicts (their share), with
+    that component's spread (the own prediction is the second, ``predictors.OWN_WEIGHT``);
+    and (c) Newell's car-following model with the vehicle's true leader: the follower's
     trajectory is its leader's moved by one jam spacing ``δ`` (the leader's length + 2 m, the
     simulator's IDM jam gap) in space and some delay in time, so that its travel time between
     ``x₁`` and ``x₂`` is the leader's between ``x₁ + δ`` and ``x₂ + δ`` (the leader's true
     trajectory interpolated). The leader is the nearest vehicle ahead in the same lane at the
     second of the hop's start. Median and 90th percentile of the absolute errors.
 ``leaders``
-    On the ``stopgo`` cases, and on NGSIM at 15 m (``bench_ngsim.py``'s cases, seeds 1–2,
-    when ``../shared`` holds the data): over the truth vehicles' detections whose speed is
+    On the ``stopgo`` and NGSIM cases: over the truth vehicles' detections whose speed is
     below ``predictors.FOLLOW_SPEED_MPS``, the share that
     :class:`flowtrack.predictors.LeaderPaths` (from the truth labels, each detection's most
-    probable lane) gives a leader, and the share of those whose leader is the true one (as
-    in ``queue``).
+    probable lane) gives a leader, the share of those whose true leader is known (as in
+    ``queue``: none where the vehicle ahead is outside the recorded trajectories), and the
+    share of these whose leader is the true one.
 
 Prints the tables and writes ``benchmarks/results/bench_link_limit.json``. Measures, never
 asserts.
@@ -53,6 +56,7 @@ asserts.
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,8 +69,14 @@ from bench_ngsim import NGSIM_FILE, ngsim_case
 
 SCENARIOS = ("free", "dense", "stopgo")
 TERMS = ("time", "lane", "occupancy", "strength", "merged", "total")
-SPEED_BINS = (0.0, 1.0, 2.0, 5.0, 10.0)
-"""True mean speeds (m/s) of the ``queue`` measurement's hops, bin edges."""
+SPEED_BINS = (0.0, 1.0, 2.0, 5.0, 10.0, 15.0)
+"""True mean speeds (m/s) of the ``queue`` measurement's hops, bin edges (the last, the
+benchmark's following speed ``predictors.FOLLOW_SPEED_MPS``)."""
+SPEED_LABELS = [f"{a:g}-{b:g}" for a, b in itertools.pairwise(SPEED_BINS)]
+NGSIM_SEEDS = (1, 2)
+"""Seeds of the sensor faults on NGSIM at 15 m (``bench_ngsim.py``'s case ``15m``)."""
+QUEUE_CASES = ("stopgo", "ngsim 15m")
+"""The cases of the ``queue`` and ``leaders`` measurements."""
 JAM_GAP_M = 2.0
 """The simulator's IDM jam gap ``s0`` for every class (m): jam spacing = length + s0."""
 NEWELL_SD_S, NEWELL_CV = 0.5, 0.1
@@ -142,7 +152,7 @@ def oracle_run(case: Case):
     for name, predictor in (("following", following), ("Newell times", newell)):
         found = solve_passes(features, case.layout, model, n_passes=1, predictor=predictor)
         rows[f"truth-costed pass, {name}"] = scores(case, features, found.labels, found.satellite)
-    return rows, (model, features, own, newell, first)
+    return rows, (model, features, own, following, newell, first)
 
 
 class NewellTimes:
@@ -269,8 +279,9 @@ def leaders(trajectories: pd.DataFrame, vehicle: np.ndarray, t: np.ndarray) -> n
     return found["leader"].fillna("").to_numpy()
 
 
-def queue_table(case: Case, features, predictor, newell: NewellTimes) -> pd.DataFrame:
-    """Arrival-time errors of the own-state and Newell predictions (module docstring)."""
+def queue_table(case: Case, features, predictor, following, newell: NewellTimes) -> pd.DataFrame:
+    """Arrival-time errors of the own-state, following and Newell predictions (module
+    docstring)."""
     truth_label = case.labels
     x, t = features["x_m"].to_numpy(), features["t_on"].to_numpy()
     line = features["line"].to_numpy()
@@ -283,11 +294,16 @@ def queue_table(case: Case, features, predictor, newell: NewellTimes) -> pd.Data
     keep = (dx > 5.0) & (dx < 20.0) & (speed < SPEED_BINS[-1])
     a, b, dx, speed = a[keep], b[keep], dx[keep], speed[keep]
     mean, var = predictor.travel(a, dx)
+    follows = np.zeros(a.size, dtype=bool)
+    follows[following._followed(a, dx)[0]] = True
+    f_mean, f_var = following.travel(a, dx)
     return pd.DataFrame(
         {
-            "speed_bin": pd.cut(speed, SPEED_BINS).astype(str),
+            "speed_bin": pd.cut(speed, SPEED_BINS, labels=SPEED_LABELS),
             "own_error_s": np.abs(t[b] - t[a] - mean),
             "own_claimed_sd_s": np.sqrt(var),
+            "follow_error_s": np.where(follows, np.abs(t[b] - t[a] - f_mean), np.nan),
+            "follow_claimed_sd_s": np.where(follows, np.sqrt(f_var), np.nan),
             "newell_error_s": np.abs(t[b] - t[a] - newell.newell(a, dx)),
         }
     )
@@ -295,13 +311,17 @@ def queue_table(case: Case, features, predictor, newell: NewellTimes) -> pd.Data
 
 def summarise_queue(hops: pd.DataFrame) -> pd.DataFrame:
     """Median and 90th percentile of the errors per speed bin."""
-    g = hops.groupby("speed_bin", sort=True)
+    g = hops.groupby(["case", "speed_bin"], sort=True, observed=True)
     return pd.DataFrame(
         {
             "hops": g.size(),
             "own median s": g["own_error_s"].median(),
             "own p90 s": g["own_error_s"].quantile(0.9),
             "own claimed sd s": g["own_claimed_sd_s"].median(),
+            "following": g["follow_error_s"].apply(lambda s: float(s.notna().mean())),
+            "following median s": g["follow_error_s"].median(),
+            "following p90 s": g["follow_error_s"].quantile(0.9),
+            "leader's sd s": g["follow_claimed_sd_s"].median(),
             "newell median s": g["newell_error_s"].median(),
             "newell p90 s": g["newell_error_s"].quantile(0.9),
             "newell with leader": g["newell_error_s"].apply(lambda s: float(s.notna().mean())),
@@ -329,10 +349,16 @@ def leader_agreement(case: Case) -> dict:
     true = pd.Series(leaders(case.truth.trajectories, case.names[slow], t)).map(label_of)
     true = true.fillna(-1).to_numpy().astype(np.int64)
     has = found[slow] >= 0
+    # The truth has no leader where the vehicle ahead is beyond the recorded stretch (NGSIM's
+    # 84 m) or the follower has no trajectory sample at that second: not a wrong leader.
+    known = has & (true >= 0)
     return {
         "slow_detections": int(slow.size),
         "with_leader": float(has.mean()) if slow.size else np.nan,
-        "leader_is_true": float(np.mean(found[slow][has] == true[has])) if has.any() else np.nan,
+        "true_leader_known": float(np.mean(known[has])) if has.any() else np.nan,
+        "leader_is_true": float(np.mean(found[slow][known] == true[known]))
+        if known.any()
+        else np.nan,
     }
 
 
@@ -343,25 +369,28 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=RESULTS_DIR / "bench_link_limit.json")
     args = parser.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")]
-    oracle, terms, hops, agreement = [], [], [], []
-    for scenario in SCENARIOS:
-        for seed in seeds:
-            case = load(paper_case(scenario, seed, args.duration))
-            rows, (model, features, own, newell, first) = oracle_run(case)
-            for method, row in rows.items():
-                oracle.append({"scenario": scenario, "seed": seed, "method": method, **row})
-            term = term_table(model, features, own, case.labels, first)
-            terms.append({"scenario": scenario, "seed": seed, **term})
-            if scenario == "stopgo":
-                hops.append(queue_table(case, features, own, newell).assign(seed=seed))
-                agreement.append({"case": "stopgo", "seed": seed, **leader_agreement(case)})
-            print(f"{scenario} seed {seed}: {rows}", flush=True)
+    folders = [
+        (scenario, seed, paper_case(scenario, seed, args.duration))
+        for scenario in SCENARIOS
+        for seed in seeds
+    ]
     if NGSIM_FILE.exists():
-        for seed in (1, 2):
-            case = load(ngsim_case("15m", seed))
-            agreement.append({"case": "ngsim 15m", "seed": seed, **leader_agreement(case)})
+        folders += [("ngsim 15m", seed, ngsim_case("15m", seed)) for seed in NGSIM_SEEDS]
     else:
-        print(f"{NGSIM_FILE} is absent: no NGSIM leader agreement", flush=True)
+        print(f"{NGSIM_FILE} is absent: no NGSIM cases", flush=True)
+    oracle, terms, hops, agreement = [], [], [], []
+    for scenario, seed, folder in folders:
+        case = load(folder)
+        rows, (model, features, own, following, newell, first) = oracle_run(case)
+        for method, row in rows.items():
+            oracle.append({"scenario": scenario, "seed": seed, "method": method, **row})
+        term = term_table(model, features, own, case.labels, first)
+        terms.append({"scenario": scenario, "seed": seed, **term})
+        if scenario in QUEUE_CASES:
+            table = queue_table(case, features, own, following, newell)
+            hops.append(table.assign(case=scenario, seed=seed))
+            agreement.append({"case": scenario, "seed": seed, **leader_agreement(case)})
+        print(f"{scenario} seed {seed}: {rows}", flush=True)
     oracle = pd.DataFrame(oracle)
     terms = pd.DataFrame(terms)
     mean = oracle.groupby(["scenario", "method"], sort=False)[["idf1", "track_accuracy"]].mean()
@@ -371,7 +400,7 @@ def main(argv=None) -> int:
     print("\nWrong hops of the truth-costed pass: which terms prefer the wrong target")
     print(shares.T.to_string(float_format="{:.3f}".format))
     queue = summarise_queue(pd.concat(hops, ignore_index=True))
-    print("\nstopgo: arrival-time errors of slow true hops, own state against Newell")
+    print("\nArrival-time errors of slow true hops: own state, following, Newell")
     print(queue.to_string(float_format="{:.2f}".format))
     agreement = pd.DataFrame(agreement)
     print("\nThe tracker's leader against the true one (detections below following speed)")

@@ -143,6 +143,20 @@ def _merged_link(model, occupancy_s, dt_s, speed_mps=25.0, **split):
     )
 
 
+def test_a_second_travel_prediction_mixes_into_the_time_term():
+    dt = np.array([0.6, 3.0, 3.0])
+    alternative = (np.full(3, 3.0), np.full(3, 0.04), np.array([np.log(0.2)] * 2 + [-np.inf]))
+    plain = _merged_link(MODEL, 0.3, dt)
+    mixed = _merged_link(MODEL, 0.3, dt, alternative=alternative)
+    first = costs.time_loglik(MODEL, dt, np.full(3, 0.6), np.full(3, 0.002), dx_m=np.full(3, 15.0))
+    other = costs.time_loglik(MODEL, dt, alternative[0], alternative[1], dx_m=np.full(3, 15.0))
+    expected = np.log(0.8 * np.exp(first) + 0.2 * np.exp(other))
+    np.testing.assert_allclose(mixed["time"][:2], expected[:2])
+    # A link at the second prediction's time becomes likely; none without a weight changes.
+    assert mixed["total"].iloc[1] > plain["total"].iloc[1] + 5.0
+    assert mixed["time"].iloc[2] == plain["time"].iloc[2]
+
+
 def test_a_merged_target_is_read_by_its_end():
     # Began 0.4 s early by another vehicle's field, ended where this vehicle's event ends.
     merged = _merged_link(MODEL, [0.7, 0.7], [0.2, 0.6])

@@ -15,6 +15,7 @@ from flowtrack.features import detection_features
 from flowtrack.graph import EdgeKind, build_graph, sensor_pairs, track_labels
 from flowtrack.layout import Layout
 from flowtrack.solvers import solve_flow
+from flowtrack.windows import assignment_changes
 
 
 def _rank(layout: Layout) -> np.ndarray:
@@ -84,10 +85,41 @@ def test_links_go_forward_and_are_feasible(scene):
     assert (g.n_missed[g.links()] <= 2).all()
 
 
-def _unpruned_graph(detections, layout, model, max_skip):
+class _SecondComponent:
+    """A predictor whose travel times are twice ``right``'s, sure to 0.01 s, with
+    ``right``'s as a second component of weight ``weight`` (none at 0); the rest is
+    ``right``'s."""
+
+    def __init__(self, right, weight):
+        self.right, self.weight = right, weight
+        self.speed_mps = right.speed_mps
+
+    def travel(self, source, dx_m):
+        mean, _ = self.right.travel(source, dx_m)
+        return 2.0 * mean, np.full(np.shape(mean), 1e-4)
+
+    def alternative_travel(self, source, dx_m):
+        mean, var = self.right.travel(source, dx_m)
+        with np.errstate(divide="ignore"):
+            return mean, var, np.full(np.shape(mean), np.log(self.weight))
+
+    def lane_prob(self, source):
+        return self.right.lane_prob(source)
+
+    def signature(self, source, target, same_line):
+        return self.right.signature(source, target, same_line)
+
+
+def _mixed(detections, layout, model, weight=0.2):
+    """:class:`_SecondComponent` of the default prior."""
+    f = detection_features(detections, layout)
+    return _SecondComponent(graph.DetectionPrior(f, layout, model), weight)
+
+
+def _unpruned_graph(detections, layout, model, max_skip, predictor=None):
     """Every link inside the hard travel-time bounds, found by a loop over sensor pairs."""
     f = detection_features(detections, layout)
-    prior = graph.DetectionPrior(f, layout, model)
+    prior = predictor or graph.DetectionPrior(f, layout, model)
     window = (f["t_on"].min(), f["t_on"].max())
     log_null = graph.detection_null_density(model, f, layout, prior)
     ends = graph._entry_exit_loglik(model, layout, f, prior.speed_mps, window, log_null)
@@ -108,14 +140,22 @@ def _unpruned_graph(detections, layout, model, max_skip):
 
 
 @pytest.mark.parametrize(
-    "kw", [{}, {"stagger_m": 6.0}, {"headway_s": 3.0, "speed_mps": 4.0, "speed_spread": 0.02}]
+    "kw, mixed",
+    [
+        ({}, False),
+        ({"stagger_m": 6.0}, False),
+        ({"headway_s": 3.0, "speed_mps": 4.0, "speed_spread": 0.02}, False),
+        ({}, True),
+    ],
 )
-def test_pruning_is_exact(kw):
+def test_pruning_is_exact(kw, mixed):
     sensors, detections, _ = make_scene(3, n_vehicles=24, **kw)
     layout = Layout.from_frame(sensors)
     model = LinkModel()
-    pruned = build_graph(detections, layout, model, max_skip=2)
-    full = _unpruned_graph(detections, layout, model, 2)
+    # With a second travel component the search must cover its window too.
+    predictor = _mixed(detections, layout, model) if mixed else None
+    pruned = build_graph(detections, layout, model, max_skip=2, predictor=predictor)
+    full = _unpruned_graph(detections, layout, model, 2, predictor)
     assert full.n_edges > pruned.n_edges
     a, b = solve_flow(pruned, "ortools"), solve_flow(full, "ortools")
     assert a.objective == pytest.approx(b.objective, rel=1e-9)
@@ -183,6 +223,26 @@ def test_predictor_is_pluggable(scene):
     assert np.array_equal(g_new.cost_int, graph.integer_costs(cost, g_new.tail, g_new.head))
     with pytest.raises(ValueError, match="costs"):
         g_default.with_costs(cost[:-1])
+
+
+def test_a_second_travel_component_keeps_the_links_the_first_misses(scene):
+    _, layout, detections, _ = scene
+    model = LinkModel()
+    t = detections["t_on"].to_numpy()
+    found = {}
+    for name, predictor in (
+        ("right", _mixed(detections, layout, model).right),
+        ("wrong", _mixed(detections, layout, model, weight=0.0)),
+        ("mixed", _mixed(detections, layout, model)),
+    ):
+        g = build_graph(detections, layout, model, predictor=predictor)
+        solution = solve_flow(g)
+        found[name] = track_labels(g, solution.flow), solution.objective
+    # The true hops, implausible at half their speed, are found and scored by the second
+    # component: nearly the tracks of the right prediction alone (each link costs log 5 more).
+    assert assignment_changes(found["wrong"][0], found["right"][0], t) > 0.1
+    assert assignment_changes(found["mixed"][0], found["right"][0], t) < 0.01
+    assert found["mixed"][1] < found["wrong"][1] - 100.0
 
 
 def test_integer_costs_break_ties_below_resolution():

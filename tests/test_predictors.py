@@ -11,11 +11,12 @@ from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features
 from flowtrack.layout import Layout
 from flowtrack.predictors import (
-    FOLLOW_CV,
     FOLLOW_SD_S,
     JAM_SPACING_M,
+    OWN_WEIGHT,
     LeaderPaths,
     TrackPredictor,
+    follow_var,
 )
 
 X = np.array([0.0, 15.0, 30.0, 45.0])
@@ -101,12 +102,20 @@ def test_a_slow_follower_stops_where_its_leader_stopped():
     t_lead = np.interp(X + JAM_SPACING_M, X, [0.0, 3.0, 33.0, 36.0])
     expected = np.array([t_lead[1] - t_lead[0], t_lead[2] - t_lead[0]])
     np.testing.assert_allclose(mean, expected)
-    np.testing.assert_allclose(var, FOLLOW_SD_S**2 + (FOLLOW_CV * expected) ** 2)
+    np.testing.assert_allclose(var, follow_var(expected))
     # Beyond the leader's last detection, and for the leader itself: the own prediction.
     own = TrackPredictor(f, layout, model, np.array([0, 0, 0, 0, -1]), speed_mps=speed)
     far = predictor.travel(np.array([4, 0]), np.array([45.0, 15.0]))
     alone = own.travel(np.array([4, 0]), np.array([45.0, 15.0]))
     np.testing.assert_allclose(far, alone)
+    # Where the leader predicts, the own prediction stays as a second component; nowhere else.
+    rows, dx = np.array([4, 4, 0]), np.array([15.0, 45.0, 15.0])
+    alt_mean, alt_var, log_weight = predictor.alternative_travel(rows, dx)
+    mine = own.travel(rows[:1], dx[:1])
+    np.testing.assert_allclose([alt_mean[0], alt_var[0]], [mine[0][0], mine[1][0]])
+    np.testing.assert_array_equal(log_weight, [np.log(OWN_WEIGHT), -np.inf, -np.inf])
+    alone = TrackPredictor(f, layout, model, labels, speed_mps=speed, follow=False)
+    assert alone.alternative_travel(rows, dx) is None
 
 
 @pytest.mark.parametrize("speed_mps, follow_speed_mps", [(5.0, 15.0), (25.0, 15.0), (5.0, 0.0)])
@@ -126,10 +135,19 @@ def test_followers_use_the_leader_only_in_congested_traffic(speed_mps, follow_sp
         # Every car drives at the same speed: its leader's travel time is its own.
         lead = follows[rows]
         np.testing.assert_allclose(mean[lead], 15.0 / speed_mps, atol=0.05)
-        np.testing.assert_allclose(var[lead], FOLLOW_SD_S**2 + (FOLLOW_CV * mean[lead]) ** 2)
+        np.testing.assert_allclose(var[lead], follow_var(mean[lead]))
     else:
         alone = TrackPredictor(f, layout, model, truth, follow=False).travel(
             rows, np.full(rows.size, 15.0)
         )
         np.testing.assert_array_equal(mean, alone[0])
         np.testing.assert_array_equal(var, alone[1])
+
+
+def test_the_follow_spread_grows_faster_than_the_travel_time():
+    """A leader's stop between two of its detections is interpolated over: the longer the
+    hop takes, the larger its share of the error."""
+    tau = np.array([0.0, 2.0, 10.0, 40.0])
+    sd = np.sqrt(follow_var(tau))
+    assert sd[0] == pytest.approx(FOLLOW_SD_S)
+    assert np.all(np.diff(sd / np.maximum(tau, 1e-9))[1:] > 0)

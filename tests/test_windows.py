@@ -197,7 +197,7 @@ def test_progress_never_steps_back(scene):
 
 @pytest.mark.parametrize(
     "n_passes, follow_speed_mps, shift, to_global",
-    [(1, 0.0, 0.005, 0.005), (3, 0.0, 0.005, 0.01), (3, 15.0, 0.02, 0.02)],
+    [(1, 0.0, 0.005, 0.005), (3, 0.0, 0.005, 0.01), (3, 15.0, 0.01, 0.01)],
 )
 def test_grid_shift_changes_few_assignments_on_stopgo(
     stopgo, n_passes, follow_speed_mps, shift, to_global
@@ -205,8 +205,8 @@ def test_grid_shift_changes_few_assignments_on_stopgo(
     # The issue's 0.5 %, with one sweep (0.22 % here; 0.26 % from one window over
     # everything) and with the default three (0.38 %; 0.52 %; 1.10 % and 1.11 % when the
     # passes ran inside each window, re-costed from the window's own tracks). With followers
-    # predicted from their leaders' tracks (LinkModel.follow_speed_mps 15 m/s) 1.51 % and
-    # 1.24 %: a track that differs changes its followers' predictions.
+    # predicted from their leaders' tracks (LinkModel.follow_speed_mps 15 m/s) 0.79 % and
+    # 0.46 %: a track that differs changes its followers' predictions.
     sensors, detections, _ = stopgo
     t = detections["t_on"].to_numpy()
     model = LinkModel(follow_speed_mps=follow_speed_mps)

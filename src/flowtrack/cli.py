@@ -415,10 +415,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--follow",
         action="store_true",
-        help="flow: predict vehicles slower than 15 m/s from the track of the vehicle ahead "
-        "(Newell's car-following model, LinkModel.follow_speed_mps): more accurate on the "
-        "simulator's stop-and-go, less on real NGSIM traffic, and the result moves more "
-        "with the window grid (benchmarks/README.md); off by default",
+        help="flow: predict vehicles slower than 15 m/s mostly from the track of the vehicle "
+        "ahead (Newell's car-following model, LinkModel.follow_speed_mps): more accurate in "
+        "congestion, on the simulator's stop-and-go and on real NGSIM traffic, the same in "
+        "free flow, but the result moves more with the window grid (benchmarks/README.md); "
+        "off by default",
     )
     p.add_argument(
         "--motion",

@@ -190,11 +190,12 @@ class LinkModel:
     follow_speed_mps : float
         Below this speed a tracked vehicle with a leader is predicted to follow it, m/s:
         when the re-weighting costs links from tracks
-        (:class:`flowtrack.predictors.TrackPredictor`), its travel times are its leader's
-        one jam spacing further on (Newell's car-following model). Default 0: off. At
-        :data:`flowtrack.predictors.FOLLOW_SPEED_MPS` (15 m/s; ``flowtrack solve --follow``)
-        it gains on the simulator's stop-and-go and loses on real NGSIM traffic
-        (``benchmarks/README.md``), and the result moves more with the window grid.
+        (:class:`flowtrack.predictors.TrackPredictor`), its travel times are mostly its
+        leader's one jam spacing further on (Newell's car-following model). Default 0: off.
+        At :data:`flowtrack.predictors.FOLLOW_SPEED_MPS` (15 m/s; ``flowtrack solve
+        --follow``) it gains on the simulator's stop-and-go and on real NGSIM traffic and
+        leaves free and dense flow as they were (``benchmarks/README.md``), but the result
+        moves more with the window grid.
     v_min_mps, v_max_mps : float
         Feasible speeds, m/s (0.3–45): links implying other speeds are not considered.
     """
@@ -323,6 +324,22 @@ def time_loglik(
         part = np.log(model.p_travel_broad) + _log_normal_pdf(ratio2 / sb2, sb2) - log_dt
         terms.append(np.where(hop, part, -np.inf))
     return np.logaddexp.reduce(np.broadcast_arrays(*terms), axis=0)
+
+
+def _mixed_time(model, time, dt_s, alternative, n_timing, dx_m):
+    """``time`` (nats) mixed with the time term of the ``alternative`` prediction where it
+    has a finite log weight (see :func:`link_loglik`)."""
+    alt_mean, alt_var, log_weight = alternative
+    at = np.flatnonzero(np.isfinite(log_weight))
+    if at.size == 0:
+        return time
+    dx = None if dx_m is None else np.broadcast_to(dx_m, np.shape(time))[at]
+    dt = np.broadcast_to(np.asarray(dt_s, dtype=float), np.shape(time))[at]
+    other = time_loglik(model, dt, alt_mean[at], alt_var[at], n_timing, dx)
+    w = log_weight[at]
+    time = np.array(time, dtype=float)
+    time[at] = np.logaddexp(np.log1p(-np.exp(w)) + time[at], w + other)
+    return time
 
 
 def stop_possible(model: LinkModel, dx_m, mean_s) -> np.ndarray:
@@ -673,6 +690,7 @@ def link_loglik(
     source_log_strength=None,
     split_occupancy_s=None,
     split_log_weight=None,
+    alternative=None,
 ) -> pd.DataFrame:
     """Full link score, term by term, for ``n`` candidate links (all arguments length ``n``).
 
@@ -693,9 +711,15 @@ def link_loglik(
     target is not read as a merged event. ``split_occupancy_s`` and ``split_log_weight``
     (the target's occupancy as a split event's first part and the log probability of that
     reading, :func:`flowtrack.satellites.split_occupancy`) mix that reading into the
-    occupancy term where finite.
+    occupancy term where finite. ``alternative`` (mean s, variance s², log weight ``log w``;
+    −inf where none) is a second travel prediction: there the time term is the mixture
+    ``(1 − w) · time(mean_s, var_s2) + w · time(alternative)``; the merged reading keeps the
+    first prediction (the trackers' alternatives are for followers, slower than
+    ``follow_speed_mps``, which ``--follow`` sets no higher than ``merged_min_speed_mps``).
     """
     time = time_loglik(model, dt_s, mean_s, var_s2, n_timing, dx_m)
+    if alternative is not None:
+        time = _mixed_time(model, time, dt_s, alternative, n_timing, dx_m)
     lane, target_lane = lane_loglik(model, source_lane_prob, line, side, dx_m, source_log_strength)
     occ = occupancy_loglik(model, occupancy_s, predicted_log_occupancy, occupancy_var, speed_mps)
     if split_occupancy_s is not None:

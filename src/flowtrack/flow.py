@@ -37,6 +37,7 @@ from flowtrack.graph import (
     DetectionPrior,
     FlowGraph,
     LinkPredictor,
+    alternative_travel,
     build_graph_links,
     detection_null_density,
     track_labels,
@@ -279,6 +280,9 @@ class Rows:
 
     def travel(self, source, dx_m):
         return self.predictor.travel(self.rows[source], dx_m)
+
+    def alternative_travel(self, source, dx_m):
+        return alternative_travel(self.predictor, self.rows[source], dx_m)
 
     def lane_prob(self, source):
         return self.predictor.lane_prob(self.rows[source])

@@ -130,7 +130,11 @@ class LinkPredictor(Protocol):
     """Speed at each detection, m/s: how far a vehicle gets between a window edge and it."""
 
     def travel(self, source: np.ndarray, dx_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Predicted travel time (s) over ``dx_m`` metres from ``source`` and its variance (s²)."""
+        """Predicted travel time (s) over ``dx_m`` metres from ``source`` and its variance (s²).
+
+        A predictor may also offer ``alternative_travel(source, dx_m)``: a second Gaussian
+        component of the travel-time density, (mean s, variance s², log weight, −inf where
+        none) or None (see :func:`alternative_travel`)."""
 
     def lane_prob(self, source: np.ndarray) -> np.ndarray:
         """Lane distribution at ``source``, shape (n, n_lanes)."""
@@ -192,6 +196,13 @@ class DetectionPrior:
         zero = np.zeros(np.shape(source))
         log_occ, occ_var = self._log_occ[source], self._occ_var[source]
         return log_occ, occ_var, self._log_strength[source], zero, np.asarray(same_line)
+
+
+def alternative_travel(predictor: LinkPredictor, source: np.ndarray, dx_m: np.ndarray):
+    """The predictor's second travel-time component where it has one (its
+    ``alternative_travel``): (mean s, variance s², log weight), or None."""
+    method = getattr(predictor, "alternative_travel", None)
+    return None if method is None else method(source, dx_m)
 
 
 def link_scores(
@@ -263,6 +274,7 @@ def link_scores(
         log_null_density=None if log_null_density is None else log_null_density[target],
         split_occupancy_s=joined[target],
         split_log_weight=log_weight[target],
+        alternative=alternative_travel(predictor, source, dx),
     )
 
 
@@ -578,11 +590,19 @@ def _candidate_links(
         need = (
             exit_loglik[q_src] + entry_floor - sig_bound - costs.detect_loglik(model, miss[q_pair])
         )
-        half = costs.time_window(model, var, need)
-        broad_lo, broad_hi = costs.broad_travel_window_above(model, dx, mean, need)
-        with np.errstate(invalid="ignore"):
-            lo = np.fmin(mean - half, broad_lo)
-            hi = np.fmax(mean + half, broad_hi)
+        other = alternative_travel(predictor, q_src, dx)
+        at = np.zeros(0, dtype=np.int64) if other is None else np.flatnonzero(np.isfinite(other[2]))
+        # A mixture (1 − w)·a + w·b reaches e^need only if one of its parts reaches half of it:
+        # the union of each part's window at that share.
+        log_w = other[2][at] if at.size else np.zeros(0)
+        need_main = need.copy()
+        need_main[at] -= np.log(2.0) + np.log1p(-np.exp(log_w))
+        lo, hi = _travel_window(model, dx, mean, var, need_main)
+        if at.size:
+            o_lo, o_hi = _travel_window(
+                model, dx[at], other[0][at], other[1][at], need[at] - np.log(2.0) - log_w
+            )
+            lo[at], hi[at] = np.fmin(lo[at], o_lo), np.fmax(hi[at], o_hi)
         lo = np.maximum(lo, lo_hard[q_pair])
         hi = np.minimum(hi, hi_hard[q_pair])
         open_ = np.isfinite(lo) & np.isfinite(hi) & (lo <= hi)
@@ -613,6 +633,15 @@ def _candidate_links(
             q, tgt = np.concatenate([q, more[fresh]]), np.concatenate([tgt, at[fresh]])
         pair = q_pair[q]
         yield q_src[q], tgt, miss[pair], kind[pair], mean[q], var[q]
+
+
+def _travel_window(model, dx, mean, var, need):
+    """Travel times (s) where the time term of a prediction ``mean``, ``var`` (s, s²) over
+    ``dx`` (m) can reach ``need`` (nats): its Gaussian's window and its broad component's."""
+    half = costs.time_window(model, var, need)
+    broad_lo, broad_hi = costs.broad_travel_window_above(model, dx, mean, need)
+    with np.errstate(invalid="ignore"):
+        return np.fmin(mean - half, broad_lo), np.fmax(mean + half, broad_hi)
 
 
 def _merged_targets(model, predictor, q_src, mean, var, need, hard, key_off, base):

@@ -8,10 +8,11 @@ detections (:func:`lane_filter`), its last field strength seen on every lane lin
 magnetic length. Sources in no track fall back to the bare-detection prior.
 
 In congested traffic (below ``LinkModel.follow_speed_mps``) a tracked source's travel times come
-from the track of the vehicle ahead of it instead (:class:`LeaderPaths`): Newell's
+mostly from the track of the vehicle ahead of it (:class:`LeaderPaths`): Newell's
 car-following model makes a follower's trajectory its leader's moved by one jam spacing in
 space and a delay in time, so the leader's track says when the follower will stop and move
-on, which its own speed cannot.
+on, which its own speed cannot. The own prediction keeps a share (:data:`OWN_WEIGHT`) for
+where the leader found is the wrong one.
 
 Re-costing the time-space graph with it and solving again is the iterative re-weighting of the
 global optimiser: a constant-velocity vehicle's consecutive links are not independent, and the
@@ -50,13 +51,38 @@ the ~2 m gap the simulator's IDM keeps, ``min_gap_m``). A GUESS for real traffic
 FOLLOW_SPEED_MPS = 15.0
 """The ``LinkModel.follow_speed_mps`` that turns following on (``flowtrack solve --follow``,
 the benchmarks' ``flow-follow``): chosen ad hoc on ``bench_accuracy``'s ``stopgo`` cases,
-seeds 1–3, among 10, 15, 20 and 45 m/s (those runs are not kept)."""
+seeds 1–3, among 10, 15, 20 and 45 m/s, with the earlier spread of :data:`FOLLOW_SD_S` and
+the leader's prediction alone (those runs are not kept)."""
 
-FOLLOW_SD_S, FOLLOW_CV = 1.0, 0.2
-"""Spread of a travel time predicted from the leader's track: ``1 s ⊕ 20 %`` of it. With the
-true leader and its true trajectory the median error is 0.2–0.5 s below 5 m/s
-(``benchmarks/bench_link_limit.py``); a leader's track from an earlier solution is wrong
-more often, and the time term's stop component takes the tail."""
+FOLLOW_SD_S, FOLLOW_CV, FOLLOW_STOP_PER_S = 0.1, 0.2, 0.04
+"""Spread of a travel time ``τ`` predicted from the leader's track (:func:`follow_var`):
+``0.1 s ⊕ 20 % of τ ⊕ 0.04 τ²/s``. The leader's passing times are interpolated between its
+detections a sensor spacing apart, so where it stopped in between the error grows with the
+stop, faster than ``τ``; from the truth tracks this prediction errs by about a tenth of a
+second above 5 m/s and by seconds below 2 m/s (``benchmarks/bench_link_limit.py``,
+``queue``). The wrong leaders and swapped tails of a solution's tracks are left to the time
+term's stop component and to the own prediction kept beside it (:data:`OWN_WEIGHT`). Chosen
+ad hoc among eight such spreads, for the leader's prediction alone (before the own one was
+kept), by the windowed ``flow-follow`` on ``bench_accuracy``'s ``stopgo`` seeds 1–3 and
+``bench_ngsim``'s ``15m`` seeds 1–2 (those runs are not kept); ``stopgo`` seeds 4–7 and
+NGSIM at 8 m were not used. The earlier ``1 s ⊕ 20 %`` lost on NGSIM, where most slow hops
+are at 5–15 m/s and the vehicle's own state already predicts them to a tenth of a
+second."""
+
+
+OWN_WEIGHT = 0.2
+"""Weight of a follower's own prediction in its travel-time density, the leader's taking the
+rest (:meth:`TrackPredictor.alternative_travel`): a solution's tracks give wrong leaders
+(a vehicle ahead missed at the sensor, a lane misread, a swapped tail), and the leader's
+sharp prediction alone would then rule out the true link. Chosen ad hoc between 0.2 and 0.5
+on the same runs as :data:`FOLLOW_SD_S` (not kept); they differed by less than 0.001."""
+
+
+def follow_var(tau_s: np.ndarray) -> np.ndarray:
+    """Variance (s²) of a travel time ``tau_s`` (s) predicted from a leader's track:
+    :data:`FOLLOW_SD_S` ⊕ :data:`FOLLOW_CV` ⊕ :data:`FOLLOW_STOP_PER_S`."""
+    tau = np.asarray(tau_s, dtype=float)
+    return FOLLOW_SD_S**2 + (FOLLOW_CV * tau) ** 2 + (FOLLOW_STOP_PER_S * tau * tau) ** 2
 
 
 class TrackPredictor:
@@ -197,12 +223,48 @@ class TrackPredictor:
 
         A source slower than ``model.follow_speed_mps`` with a leader takes Newell's
         car-following prediction instead (:meth:`LeaderPaths.travel`: its leader's travel
-        time one jam spacing further on), within :data:`FOLLOW_SD_S` ⊕ :data:`FOLLOW_CV`;
-        where the leader's track does not span the hop, the own state's prediction (the local
-        traffic speed's below :data:`STEADY_SPEED_MPS`).
+        time one jam spacing further on), within :func:`follow_var`, and its own prediction
+        becomes the :meth:`alternative_travel`; where the leader's track does not span the
+        hop, the own state's prediction alone (the local traffic speed's below
+        :data:`STEADY_SPEED_MPS`).
         """
         source = np.atleast_1d(source)
         dx = np.broadcast_to(np.asarray(dx_m, dtype=float), source.shape)
+        mean, var = self._own_travel(source, dx)
+        at, tau = self._followed(source, dx)
+        mean[at], var[at] = tau, follow_var(tau)
+        return mean, var
+
+    def alternative_travel(self, source, dx_m):
+        """A second component of the travel-time density (:func:`flowtrack.costs.link_loglik`'s
+        ``alternative``): for the sources :meth:`travel` predicts from their leaders, their
+        own prediction with weight :data:`OWN_WEIGHT`; None where no source follows.
+
+        Returns (mean s, variance s², log weight; −inf where there is none) or None.
+        """
+        source = np.atleast_1d(source)
+        dx = np.broadcast_to(np.asarray(dx_m, dtype=float), source.shape)
+        at, _ = self._followed(source, dx)
+        if at.size == 0:
+            return None
+        mean, var = np.zeros(source.shape), np.ones(source.shape)
+        mean[at], var[at] = self._own_travel(source[at], dx[at])
+        log_weight = np.full(source.shape, -np.inf)
+        log_weight[at] = np.log(OWN_WEIGHT)
+        return mean, var, log_weight
+
+    def _followed(self, source, dx):
+        """The positions of the sources predicted from their leaders over ``dx``, and the
+        leaders' travel times (s)."""
+        follows = np.flatnonzero(self._follows(source) & (dx > 0))
+        if follows.size == 0:
+            return follows, np.zeros(0)
+        tau = self._leaders.travel(source[follows], dx[follows])
+        ok = np.isfinite(tau)
+        return follows[ok], tau[ok]
+
+    def _own_travel(self, source, dx):
+        """The own state's travel time (s) and variance (s²), writable copies."""
         mean, var = self._prior.travel(source, dx)
         mean, var = mean.copy(), var.copy()
         tracked = self.tracked[source] & (self.speed_mps[source] >= STEADY_SPEED_MPS)
@@ -212,13 +274,6 @@ class TrackPredictor:
             target = x[:, 0] + dx[tracked]
             tau, tau_var = kalman.predict_arrival(x, P, target, self.q, v_min=self.model.v_min_mps)
             mean[tracked], var[tracked] = tau, tau_var
-        follows = np.flatnonzero(self._follows(source) & (dx > 0))
-        if follows.size:
-            tau = self._leaders.travel(source[follows], dx[follows])
-            ok = np.isfinite(tau)
-            at = follows[ok]
-            mean[at] = tau[ok]
-            var[at] = FOLLOW_SD_S**2 + (FOLLOW_CV * tau[ok]) ** 2
         return mean, var
 
     def lane_prob(self, source):
@@ -270,8 +325,9 @@ class LeaderPaths:
     Only tracked detections count: where the vehicle ahead was missed at the sensor (or left
     out), the leader is the one two ahead, moved by one jam spacing where Newell's model
     would move it by two; and no headway bounds the leader (a follower may be predicted from
-    a vehicle a minute ahead). Compared with the truth trajectories, the leader so found is
-    the vehicle ahead less often on NGSIM than on the simulator (``benchmarks/README.md``).
+    a vehicle a minute ahead). Made from the truth labels, the leader so found is the true
+    vehicle ahead for about nine in ten slow detections, on the simulator's stop-and-go and
+    on NGSIM alike (``benchmarks/bench_link_limit.py``, ``leaders``).
     """
 
     def __init__(self, features: pd.DataFrame, labels: np.ndarray, lane: np.ndarray):

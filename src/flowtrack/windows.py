@@ -93,8 +93,8 @@ README), so a fourth sweep changes the result again; it does not improve it (IDF
 variant ``flow-4pass`` in ``bench_accuracy_passes.json``). Predicting slow vehicles from
 their leaders' tracks (``LinkModel.follow_speed_mps``) ties a queue's tracks together, so a
 track that differs between two grids changes its followers' costs in the next sweep: the
-10-min case's shift is then 0.41 %, 0.69 % from one window over everything
-(``bench_windows_shift_follow.json``).
+10-min case's shift is then 0.42 %, 0.52 % and 0.57 % from one window over everything
+(``bench_windows_shift_follow.json``), and the test's case's 0.79 %, over the 0.5 %.
 
 Parallel windows. With ``n_jobs = 2`` a forked worker solves the second half of the grid
 speculatively, starting with nothing carried, while this process solves the first half. The
