@@ -10,7 +10,8 @@ of ``--jobs 2`` is counted: the peak of this process plus the worker's):
   solve, summed over windows) / result tables / write, per-window statistics, peak memory,
   and, after the timing, IDF1 and track accuracy against the case's truth (detection level);
   the defaults, one clock offset per sensor (``one-offset``), one pass without clocks
-  (``one-pass``) and the defaults without tail exchanges (``no-exchanges``); and the KM
+  (``one-pass``) and the defaults without tail exchanges (``no-exchanges``), or those of
+  ``--variants`` (also ``follow``: following the vehicle ahead); and the KM
   baseline (``solve.tracker("km")``) end to end on the same case.
   ``--big`` adds a 4,600 s case of about 1.0 M detections.
 - ``scaling``: the first T seconds of the big case, T chosen for 1e3 … 1e6 detections;
@@ -31,6 +32,8 @@ Usage::
         -o benchmarks/results/bench_windows_shift_break.json
     PYTHONPATH=src nice python benchmarks/bench_windows.py --only shift --follow-speed 15 \
         -o benchmarks/results/bench_windows_shift_follow.json
+    PYTHONPATH=src nice python benchmarks/bench_windows.py --only hour --variants default \
+        follow --jobs 1 --repeat 1 -o benchmarks/results/bench_windows_hour_follow.json
 """
 
 from __future__ import annotations
@@ -119,19 +122,28 @@ VARIANTS = {
     "one-pass": {"n_passes": 1, "calibrate_clocks": False},
     # The defaults without the tail exchanges after the last pass (flowtrack.exchanges).
     "no-exchanges": {"exchanges": False},
+    # Slow vehicles predicted from their leaders' tracks (flowtrack solve --follow).
+    "follow": {"follow": True},
 }
+"""``WindowedFlowTracker`` settings of the ``hour`` variants; ``follow`` sets the model's
+``follow_speed_mps`` to ``predictors.FOLLOW_SPEED_MPS``."""
 
 
 def run_end_to_end(folder: str, jobs: int, out: str, variant: str = "default") -> dict:
     """Read, track, write; per-stage wall times (s) and peak memory (MiB)."""
     from flowtrack import io
+    from flowtrack.costs import LinkModel
+    from flowtrack.predictors import FOLLOW_SPEED_MPS
     from flowtrack.windows import WindowedFlowTracker
 
     start = time.perf_counter()
     sensors = io.read_sensors(Path(folder) / "sensors.csv")
     detections = io.read_detections(Path(folder) / "detections.csv", sensors)
     read = time.perf_counter()
-    tracker = WindowedFlowTracker(n_jobs=jobs, **VARIANTS[variant]).fit(detections, sensors)
+    settings = dict(VARIANTS[variant])
+    if settings.pop("follow", False):
+        settings["model"] = LinkModel(follow_speed_mps=FOLLOW_SPEED_MPS)
+    tracker = WindowedFlowTracker(n_jobs=jobs, **settings).fit(detections, sensors)
     fitted = time.perf_counter()
     io.write_result(out, tracker.result_)
     written = time.perf_counter()
@@ -261,6 +273,13 @@ def main(argv=None) -> int:
     parser.add_argument("--data", type=Path, default=Path("/tmp/flowtrack-windows"))
     parser.add_argument("--only", nargs="*", default=["hour", "scaling", "shift"])
     parser.add_argument("--jobs", type=int, nargs="*", default=[1, 2])
+    parser.add_argument(
+        "--variants",
+        nargs="*",
+        default=["default", "one-offset", "one-pass", "no-exchanges"],
+        help=f"hour: the variants to run, of {list(VARIANTS)} (default: all but follow); "
+        "'default' with every --jobs, the others with one job",
+    )
     parser.add_argument("--big", action="store_true", help="also the 1.0 M-detection case")
     parser.add_argument("--repeat", type=int, default=2, help="end-to-end runs per setting")
     parser.add_argument(
@@ -298,8 +317,11 @@ def main(argv=None) -> int:
         names = ["paper-1h", "paper-1m"] if args.big else ["paper-1h"]
         for name in names:
             folder = ensure_case(args.data, name)
-            settings = [("default", jobs) for jobs in args.jobs]
-            settings += [("one-offset", 1), ("one-pass", 1), ("no-exchanges", 1)]
+            settings = [
+                (variant, jobs)
+                for variant in args.variants
+                for jobs in (args.jobs if variant == "default" else [1])
+            ]
             for variant, jobs in settings:
                 for _ in range(args.repeat):
                     out = args.data / f"result-{name}-{variant}-{jobs}"
