@@ -276,6 +276,7 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--variants",
         nargs="*",
+        choices=list(VARIANTS),
         default=["default", "one-offset", "one-pass", "no-exchanges"],
         help=f"hour: the variants to run, of {list(VARIANTS)} (default: all but follow); "
         "'default' with every --jobs, the others with one job",

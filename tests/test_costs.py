@@ -143,6 +143,18 @@ def _merged_link(model, occupancy_s, dt_s, speed_mps=25.0, **split):
     )
 
 
+def test_the_search_window_holds_a_time_term_its_three_parts_lift_over_the_level():
+    # Each of the Gaussian, the clock outlier and the stop part is below the level less
+    # log 2 here, yet their sum is above the level: each part must be bounded at less log 3.
+    dx, mean, var, level = 60.0, 3.3039, 0.00142, -3.834
+    dt = 3.4927
+    term = costs.time_loglik(MODEL, np.array([dt]), np.array([mean]), np.array([var]), 2, dx)
+    assert term[0] > level
+    half = costs.time_window(MODEL, np.array([var]), np.array([level]))[0]
+    lo, hi = costs.broad_travel_window_above(MODEL, dx, np.array([mean]), np.array([level]))
+    assert min(mean - half, lo[0]) <= dt <= max(mean + half, hi[0])
+
+
 def test_a_second_travel_prediction_mixes_into_the_time_term():
     dt = np.array([0.6, 3.0, 3.0])
     alternative = (np.full(3, 3.0), np.full(3, 0.04), np.array([np.log(0.2)] * 2 + [-np.inf]))

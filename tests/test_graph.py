@@ -146,6 +146,7 @@ def _unpruned_graph(detections, layout, model, max_skip, predictor=None):
         ({"stagger_m": 6.0}, False),
         ({"headway_s": 3.0, "speed_mps": 4.0, "speed_spread": 0.02}, False),
         ({}, True),
+        ({"headway_s": 3.0, "speed_mps": 4.0, "speed_spread": 0.02}, True),
     ],
 )
 def test_pruning_is_exact(kw, mixed):

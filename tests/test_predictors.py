@@ -9,6 +9,7 @@ from conftest import make_scene
 
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features
+from flowtrack.flow import Rows
 from flowtrack.layout import Layout
 from flowtrack.predictors import (
     FOLLOW_SD_S,
@@ -151,3 +152,23 @@ def test_the_follow_spread_grows_faster_than_the_travel_time():
     sd = np.sqrt(follow_var(tau))
     assert sd[0] == pytest.approx(FOLLOW_SD_S)
     assert np.all(np.diff(sd / np.maximum(tau, 1e-9))[1:] > 0)
+
+
+def test_a_window_of_rows_passes_the_second_component_on():
+    # The windows cost their links through flow.Rows: without it the mixture would be lost.
+    layout, f = one_lane([(0, 0.0), (1, 3.0), (2, 33.0), (3, 36.0), (0, 2.0)])
+    model = LinkModel(follow_speed_mps=15.0)
+    labels = np.array([0, 0, 0, 0, 1])
+    predictor = TrackPredictor(f, layout, model, labels, speed_mps=np.full(len(f), 5.0))
+    dx = np.array([15.0, 15.0])
+    got = Rows(predictor, np.array([4, 0])).alternative_travel(np.array([0, 1]), dx)
+    want = predictor.alternative_travel(np.array([4, 0]), dx)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert np.isfinite(got[2][0]) and np.isneginf(got[2][1])
+
+
+def test_following_faster_than_merged_readings_is_refused():
+    with pytest.raises(ValueError, match="merged_min_speed_mps"):
+        LinkModel(follow_speed_mps=20.0)
+    assert LinkModel(follow_speed_mps=20.0, merged_min_speed_mps=20.0).follow_speed_mps == 20.0

@@ -70,6 +70,9 @@ from flowtrack.features import EFFECTIVE_LENGTH_M
 from flowtrack.layout import Layout, line_bounds_lane
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
+_LOG_TIME_PARTS = float(np.log(3.0))
+"""log of the number of parts of :func:`time_loglik` (Gaussian, clock outlier, stop/restart):
+their sum reaches a level only if one part reaches a third of it."""
 
 
 @dataclass(frozen=True)
@@ -236,6 +239,14 @@ class LinkModel:
     v_min_mps: float = 0.3
     v_max_mps: float = 45.0
 
+    def __post_init__(self):
+        if 0 < self.merged_min_speed_mps < self.follow_speed_mps:
+            raise ValueError(
+                f"follow_speed_mps ({self.follow_speed_mps}) above merged_min_speed_mps "
+                f"({self.merged_min_speed_mps}): a follower's merged reading would be scored "
+                "from its leader's prediction alone"
+            )
+
     def to_dict(self) -> dict[str, float]:
         """Parameters as a plain dict (JSON-safe)."""
         return {f.name: float(getattr(self, f.name)) for f in fields(self)}
@@ -362,11 +373,11 @@ def time_window(model: LinkModel, var_s2: np.ndarray, min_loglik: np.ndarray) ->
     """Half-width (s) around the predicted time outside which the Gaussian parts of
     :func:`time_loglik` are below ``min_loglik``; NaN where they are below it everywhere.
 
-    Each Gaussian is bounded by itself at ``min_loglik − log 2``, so the window may be a
-    little wider than needed but never narrower. The log-normal stop/restart part is bounded
-    separately by :func:`broad_travel_window_above`.
+    Each of the time term's three parts is bounded by itself at ``min_loglik − log 3``, so
+    the window may be a little wider than needed but never narrower. The log-normal
+    stop/restart part is bounded separately by :func:`broad_travel_window_above`.
     """
-    floor = np.asarray(min_loglik, dtype=float) - np.log(2.0)
+    floor = np.asarray(min_loglik, dtype=float) - _LOG_TIME_PARTS
     var = np.asarray(var_s2, dtype=float) + 2.0 * model.sigma_time_s**2
     parts = [(np.log1p(-model.p_time_outlier), var)]
     if model.p_time_outlier > 0:
@@ -387,7 +398,7 @@ def broad_travel_window_above(model: LinkModel, dx_m, mean_s, min_loglik):
     bounding ``−log dt`` by ``−log mean + z σ`` gives ``|z| ≤ σ + √(σ² + 2 R)``.
     """
     mean = np.asarray(mean_s, dtype=float)
-    floor = np.asarray(min_loglik, dtype=float) - np.log(2.0)
+    floor = np.asarray(min_loglik, dtype=float) - _LOG_TIME_PARTS
     sigma = model.sigma_log_travel_broad
     if model.p_travel_broad <= 0:
         nan = np.full(np.broadcast(mean, floor).shape, np.nan)

@@ -202,7 +202,10 @@ def alternative_travel(predictor: LinkPredictor, source: np.ndarray, dx_m: np.nd
     """The predictor's second travel-time component where it has one (its
     ``alternative_travel``): (mean s, variance s², log weight), or None."""
     method = getattr(predictor, "alternative_travel", None)
-    return None if method is None else method(source, dx_m)
+    other = None if method is None else method(source, dx_m)
+    if other is not None and np.any(other[2] > 0):
+        raise ValueError("alternative_travel: a log weight above 0 (a weight above 1)")
+    return other
 
 
 def link_scores(
@@ -591,18 +594,21 @@ def _candidate_links(
             exit_loglik[q_src] + entry_floor - sig_bound - costs.detect_loglik(model, miss[q_pair])
         )
         other = alternative_travel(predictor, q_src, dx)
-        at = np.zeros(0, dtype=np.int64) if other is None else np.flatnonzero(np.isfinite(other[2]))
+        mixed = np.zeros(0, dtype=np.int64)
+        if other is not None:
+            mixed = np.flatnonzero(np.isfinite(other[2]))
         # A mixture (1 − w)·a + w·b reaches e^need only if one of its parts reaches half of it:
         # the union of each part's window at that share.
-        log_w = other[2][at] if at.size else np.zeros(0)
+        log_w = other[2][mixed] if mixed.size else np.zeros(0)
         need_main = need.copy()
-        need_main[at] -= np.log(2.0) + np.log1p(-np.exp(log_w))
+        with np.errstate(divide="ignore"):
+            need_main[mixed] -= np.log(2.0) + np.log1p(-np.exp(log_w))
         lo, hi = _travel_window(model, dx, mean, var, need_main)
-        if at.size:
-            o_lo, o_hi = _travel_window(
-                model, dx[at], other[0][at], other[1][at], need[at] - np.log(2.0) - log_w
-            )
-            lo[at], hi[at] = np.fmin(lo[at], o_lo), np.fmax(hi[at], o_hi)
+        if mixed.size:
+            o_mean, o_var = other[0][mixed], other[1][mixed]
+            o_need = need[mixed] - np.log(2.0) - log_w
+            o_lo, o_hi = _travel_window(model, dx[mixed], o_mean, o_var, o_need)
+            lo[mixed], hi[mixed] = np.fmin(lo[mixed], o_lo), np.fmax(hi[mixed], o_hi)
         lo = np.maximum(lo, lo_hard[q_pair])
         hi = np.minimum(hi, hi_hard[q_pair])
         open_ = np.isfinite(lo) & np.isfinite(hi) & (lo <= hi)
