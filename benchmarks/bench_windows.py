@@ -19,6 +19,9 @@ of ``--jobs 2`` is counted: the peak of this process plus the worker's):
 - ``shift``: a medium ``stopgo`` case (10 min, 1.64 km): the grid moved by half a window;
   the share of detections assigned differently (:func:`flowtrack.windows.assignment_changes`)
   between the two grids and against one window over everything.
+- ``shift-small`` (only when asked for): the same on the small case of
+  ``tests/test_windows.py`` (5 min of ``stopgo`` on 400 m) for simulator seeds 1–5 (the
+  test's is 3), following off and at ``predictors.FOLLOW_SPEED_MPS``; simulated in memory.
 
 Cases are simulated into ``--data`` (default /tmp/flowtrack-windows) when absent, never into
 the repository. Prints tables and writes ``benchmarks/results/bench_windows.json``.
@@ -34,6 +37,8 @@ Usage::
         -o benchmarks/results/bench_windows_shift_follow.json
     PYTHONPATH=src nice python benchmarks/bench_windows.py --only hour --variants default \
         follow --jobs 1 --repeat 1 -o benchmarks/results/bench_windows_hour_follow.json
+    PYTHONPATH=src nice python benchmarks/bench_windows.py --only shift-small \
+        -o benchmarks/results/bench_windows_shift_small.json
 """
 
 from __future__ import annotations
@@ -268,6 +273,41 @@ def _child(kind: str, *args) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
+SMALL_SEEDS = (1, 2, 3, 4, 5)
+"""Simulator seeds of the ``shift-small`` case (``tests/test_windows.py`` uses 3)."""
+
+
+def small_shifts(seed: int) -> list[dict]:
+    """The grid shift (default sweeps) on the test's small ``stopgo`` case of ``seed``,
+    following off and on."""
+    from flowtrack.costs import LinkModel
+    from flowtrack.predictors import FOLLOW_SPEED_MPS
+    from flowtrack.simulate import simulate
+    from flowtrack.windows import WINDOW_S, WindowedFlowTracker, assignment_changes
+
+    sim = simulate(scenario="stopgo", duration_s=300.0, road={"length_m": 400.0}, seed=seed)
+    detections, sensors = sim.detections, sim.sensors
+    t = detections["t_on"].to_numpy()
+    rows = []
+    for follow in (0.0, FOLLOW_SPEED_MPS):
+        model = LinkModel(follow_speed_mps=follow)
+        base = WindowedFlowTracker(model=model).fit(detections, sensors)
+        shifted = WindowedFlowTracker(model=model, origin_s=float(t.min()) + WINDOW_S / 2)
+        shifted.fit(detections, sensors)
+        changed = assignment_changes(
+            base.labels_, shifted.labels_, t, base.satellite_, shifted.satellite_
+        )
+        rows.append(
+            {"seed": seed, "detections": len(t), "follow_speed_mps": follow, "shift": changed}
+        )
+        print(
+            f"small stopgo seed {seed} ({len(t)} det), follow {follow:g} m/s: "
+            f"{100 * changed:.3f} % changed",
+            flush=True,
+        )
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data", type=Path, default=Path("/tmp/flowtrack-windows"))
@@ -391,6 +431,8 @@ def main(argv=None) -> int:
                 flush=True,
             )
         payload["shift"] = rows
+    if "shift-small" in args.only:
+        payload["shift_small"] = [row for seed in SMALL_SEEDS for row in small_shifts(seed)]
     write_json(args.output, payload)
     print(f"wrote {args.output}")
     return 0

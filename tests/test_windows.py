@@ -206,7 +206,8 @@ def test_grid_shift_changes_few_assignments_on_stopgo(
     # everything) and with the default three (0.38 %; 0.52 %; 1.10 % and 1.11 % when the
     # passes ran inside each window, re-costed from the window's own tracks). With followers
     # predicted from their leaders' tracks (LinkModel.follow_speed_mps 15 m/s) 0.79 % and
-    # 0.46 %: a track that differs changes its followers' predictions.
+    # 0.46 %: a track that differs changes its followers' predictions. This seed is one of
+    # the two of five that meet 0.5 % (benchmarks/bench_windows.py --only shift-small).
     sensors, detections, _ = stopgo
     t = detections["t_on"].to_numpy()
     model = LinkModel(follow_speed_mps=follow_speed_mps)

@@ -94,7 +94,9 @@ variant ``flow-4pass`` in ``bench_accuracy_passes.json``). Predicting slow vehic
 their leaders' tracks (``LinkModel.follow_speed_mps``) ties a queue's tracks together, so a
 track that differs between two grids changes its followers' costs in the next sweep: the
 10-min case's shift is then 0.42 %, 0.52 % and 0.57 % from one window over everything
-(``bench_windows_shift_follow.json``), and the test's case's 0.79 %, over the 0.5 %.
+(``bench_windows_shift_follow.json``), and the test's case's 0.79 %, over the 0.5 %. Small
+cases move more in general: the test's 5-min case with four other simulator seeds moves
+0.50–2.23 % with following off, 0.74–2.45 % with it (``bench_windows_shift_small.json``).
 
 Parallel windows. With ``n_jobs = 2`` a forked worker solves the second half of the grid
 speculatively, starting with nothing carried, while this process solves the first half. The
