@@ -95,13 +95,13 @@ class _SecondComponent:
         self.speed_mps = right.speed_mps
 
     def travel(self, source, dx_m):
-        mean, _ = self.right.travel(source, dx_m)
-        return 2.0 * mean, np.full(np.shape(mean), 1e-4)
+        return self.travel_parts(source, dx_m)[:2]
 
-    def alternative_travel(self, source, dx_m):
+    def travel_parts(self, source, dx_m):
         mean, var = self.right.travel(source, dx_m)
         with np.errstate(divide="ignore"):
-            return mean, var, np.full(np.shape(mean), np.log(self.weight))
+            log_weight = np.full(np.shape(mean), np.log(self.weight))
+        return 2.0 * mean, np.full(np.shape(mean), 1e-4), (mean, var, log_weight)
 
     def lane_prob(self, source):
         return self.right.lane_prob(source)

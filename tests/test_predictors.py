@@ -111,12 +111,12 @@ def test_a_slow_follower_stops_where_its_leader_stopped():
     np.testing.assert_allclose(far, alone)
     # Where the leader predicts, the own prediction stays as a second component; nowhere else.
     rows, dx = np.array([4, 4, 0]), np.array([15.0, 45.0, 15.0])
-    alt_mean, alt_var, log_weight = predictor.alternative_travel(rows, dx)
+    _, _, (alt_mean, alt_var, log_weight) = predictor.travel_parts(rows, dx)
     mine = own.travel(rows[:1], dx[:1])
     np.testing.assert_allclose([alt_mean[0], alt_var[0]], [mine[0][0], mine[1][0]])
     np.testing.assert_array_equal(log_weight, [np.log(OWN_WEIGHT), -np.inf, -np.inf])
     alone = TrackPredictor(f, layout, model, labels, speed_mps=speed, follow=False)
-    assert alone.alternative_travel(rows, dx) is None
+    assert alone.travel_parts(rows, dx)[2] is None
 
 
 @pytest.mark.parametrize("speed_mps, follow_speed_mps", [(5.0, 15.0), (25.0, 15.0), (5.0, 0.0)])
@@ -161,11 +161,11 @@ def test_a_window_of_rows_passes_the_second_component_on():
     labels = np.array([0, 0, 0, 0, 1])
     predictor = TrackPredictor(f, layout, model, labels, speed_mps=np.full(len(f), 5.0))
     dx = np.array([15.0, 15.0])
-    got = Rows(predictor, np.array([4, 0])).alternative_travel(np.array([0, 1]), dx)
-    want = predictor.alternative_travel(np.array([4, 0]), dx)
-    for a, b in zip(got, want, strict=True):
+    got = Rows(predictor, np.array([4, 0])).travel_parts(np.array([0, 1]), dx)
+    want = predictor.travel_parts(np.array([4, 0]), dx)
+    for a, b in zip((*got[:2], *got[2]), (*want[:2], *want[2]), strict=True):
         np.testing.assert_array_equal(a, b)
-    assert np.isfinite(got[2][0]) and np.isneginf(got[2][1])
+    assert np.isfinite(got[2][2][0]) and np.isneginf(got[2][2][1])
 
 
 def test_following_faster_than_merged_readings_is_refused():

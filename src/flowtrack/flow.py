@@ -37,11 +37,11 @@ from flowtrack.graph import (
     DetectionPrior,
     FlowGraph,
     LinkPredictor,
-    alternative_travel,
     build_graph_links,
     detection_null_density,
     track_labels,
     track_scores,
+    travel_parts,
 )
 from flowtrack.layout import Layout
 from flowtrack.predictors import TrackPredictor
@@ -281,8 +281,8 @@ class Rows:
     def travel(self, source, dx_m):
         return self.predictor.travel(self.rows[source], dx_m)
 
-    def alternative_travel(self, source, dx_m):
-        return alternative_travel(self.predictor, self.rows[source], dx_m)
+    def travel_parts(self, source, dx_m):
+        return travel_parts(self.predictor, self.rows[source], dx_m)
 
     def lane_prob(self, source):
         return self.predictor.lane_prob(self.rows[source])

@@ -132,9 +132,8 @@ class LinkPredictor(Protocol):
     def travel(self, source: np.ndarray, dx_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Predicted travel time (s) over ``dx_m`` metres from ``source`` and its variance (s²).
 
-        A predictor may also offer ``alternative_travel(source, dx_m)``: a second Gaussian
-        component of the travel-time density, (mean s, variance s², log weight, −inf where
-        none) or None (see :func:`alternative_travel`)."""
+        A predictor may also offer ``travel_parts(source, dx_m)``: the same and a second
+        Gaussian part of the travel-time density (see :func:`travel_parts`)."""
 
     def lane_prob(self, source: np.ndarray) -> np.ndarray:
         """Lane distribution at ``source``, shape (n, n_lanes)."""
@@ -198,14 +197,17 @@ class DetectionPrior:
         return log_occ, occ_var, self._log_strength[source], zero, np.asarray(same_line)
 
 
-def alternative_travel(predictor: LinkPredictor, source: np.ndarray, dx_m: np.ndarray):
-    """The predictor's second travel-time component where it has one (its
-    ``alternative_travel``): (mean s, variance s², log weight), or None."""
-    method = getattr(predictor, "alternative_travel", None)
-    other = None if method is None else method(source, dx_m)
+def travel_parts(predictor: LinkPredictor, source: np.ndarray, dx_m: np.ndarray):
+    """The predictor's travel time (s) and variance (s²), and the second part of its
+    travel-time density where it has one (its ``travel_parts``): (mean s, variance s², log
+    weight; −inf where none), else None. :func:`costs.link_loglik` mixes the two."""
+    method = getattr(predictor, "travel_parts", None)
+    if method is None:
+        return (*predictor.travel(source, dx_m), None)
+    mean, var, other = method(source, dx_m)
     if other is not None and np.any(other[2] > 0):
-        raise ValueError("alternative_travel: a log weight above 0 (a weight above 1)")
-    return other
+        raise ValueError("travel_parts: a log weight above 0 (a weight above 1)")
+    return mean, var, other
 
 
 def link_scores(
@@ -233,8 +235,8 @@ def link_scores(
         (:func:`detection_null_density`); ``log λ_f`` if omitted. ``total`` then lacks the
         ``fused`` reading, which needs the null's satellite part: pass zeros and mix with
         :func:`costs.with_fused` for the complete ratio.
-    travel : (array, array), optional
-        ``predictor.travel(source, dx)`` of the links (s, s²) if computed already.
+    travel : tuple, optional
+        :func:`travel_parts` of the links if computed already.
     split : (array, array), optional
         Each detection's :func:`flowtrack.satellites.split_occupancy` (s, log probability),
         so that a target that begins a split event is scored by the whole event's occupancy
@@ -250,7 +252,7 @@ def link_scores(
     t_on = features["t_on"].to_numpy()
     dx = x[target] - x[source]
     same_line = line[source] == line[target]
-    mean, var = predictor.travel(source, dx) if travel is None else travel
+    mean, var, other = travel_parts(predictor, source, dx) if travel is None else travel
     log_occ, occ_var, log_strength, strength_var, same_line = predictor.signature(
         source, target, same_line
     )
@@ -277,7 +279,7 @@ def link_scores(
         log_null_density=None if log_null_density is None else log_null_density[target],
         split_occupancy_s=joined[target],
         split_log_weight=log_weight[target],
-        alternative=alternative_travel(predictor, source, dx),
+        alternative=other,
     )
 
 
@@ -544,8 +546,9 @@ def _candidate_links(
     entry_floor: float,
     sources: np.ndarray | None = None,
 ):
-    """Yield (source, target, n_missed, kind, travel mean, travel variance) chunks of
-    detection pairs worth scoring, from every detection or from the ``sources`` (bool mask).
+    """Yield (source, target, n_missed, kind, travel) chunks of detection pairs worth
+    scoring, from every detection or from the ``sources`` (bool mask); ``travel`` is the
+    links' :func:`travel_parts`.
 
     Each source detection's targets at the pair's second sensor are those whose ``t_on`` lies
     in the hard travel-time bounds and where the time term can still beat the exact pruning
@@ -589,11 +592,10 @@ def _candidate_links(
         if sources is not None:
             q_pair, q_src = q_pair[sources[q_src]], q_src[sources[q_src]]
         dx = dx_all[q_pair]
-        mean, var = predictor.travel(q_src, dx)
+        mean, var, other = travel_parts(predictor, q_src, dx)
         need = (
             exit_loglik[q_src] + entry_floor - sig_bound - costs.detect_loglik(model, miss[q_pair])
         )
-        other = alternative_travel(predictor, q_src, dx)
         mixed = np.zeros(0, dtype=np.int64)
         if other is not None:
             mixed = np.flatnonzero(np.isfinite(other[2]))
@@ -638,7 +640,8 @@ def _candidate_links(
             fresh = (occupancy[at] > own) & before & after
             q, tgt = np.concatenate([q, more[fresh]]), np.concatenate([tgt, at[fresh]])
         pair = q_pair[q]
-        yield q_src[q], tgt, miss[pair], kind[pair], mean[q], var[q]
+        other_q = None if other is None else tuple(part[q] for part in other)
+        yield q_src[q], tgt, miss[pair], kind[pair], (mean[q], var[q], other_q)
 
 
 def _travel_window(model, dx, mean, var, need):
@@ -877,14 +880,14 @@ def build_graph_links(
         fresh = ~same
     no_null = np.zeros(n)
     split = satellites.split_occupancy(model, features) if split is None else split
-    for chunk in _candidate_links(
+    for *chunk, (mean, var, other) in _candidate_links(
         model, features, layout, predictor, pairs, exit_, entry_floor, fresh
     ):
         for part in range(0, chunk[0].size, _CHUNK):
-            src, tgt, miss, kind, mean, var = (c[part : part + _CHUNK] for c in chunk)
-            scores = link_scores(
-                model, features, predictor, src, tgt, miss, no_null, (mean, var), split
-            )
+            cut = slice(part, part + _CHUNK)
+            src, tgt, miss, kind = (c[cut] for c in chunk)
+            travel = (mean[cut], var[cut], None if other is None else tuple(o[cut] for o in other))
+            scores = link_scores(model, features, predictor, src, tgt, miss, no_null, travel, split)
             parts.append(
                 ScoredLinks(
                     src.astype(np.int32),

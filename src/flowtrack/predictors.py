@@ -72,10 +72,10 @@ second."""
 
 OWN_WEIGHT = 0.2
 """Weight of a follower's own prediction in its travel-time density, the leader's taking the
-rest (:meth:`TrackPredictor.alternative_travel`): a solution's tracks give wrong leaders
+rest (:meth:`TrackPredictor.travel_parts`): a solution's tracks give wrong leaders
 (a vehicle ahead missed at the sensor, a lane misread, a swapped tail), and the leader's
 sharp prediction alone would then rule out the true link. Chosen ad hoc between 0.2 and 0.5
-on the same runs as :data:`FOLLOW_SD_S` (not kept); they differed by less than 0.001."""
+on the same runs as :data:`FOLLOW_SD_S` (not kept)."""
 
 
 def follow_var(tau_s: np.ndarray) -> np.ndarray:
@@ -224,34 +224,31 @@ class TrackPredictor:
         A source slower than ``model.follow_speed_mps`` with a leader takes Newell's
         car-following prediction instead (:meth:`LeaderPaths.travel`: its leader's travel
         time one jam spacing further on), within :func:`follow_var`, and its own prediction
-        becomes the :meth:`alternative_travel`; where the leader's track does not span the
-        hop, the own state's prediction alone (the local traffic speed's below
+        becomes the second part (:meth:`travel_parts`); where the leader's track does not
+        span the hop, the own state's prediction alone (the local traffic speed's below
         :data:`STEADY_SPEED_MPS`).
         """
-        source = np.atleast_1d(source)
-        dx = np.broadcast_to(np.asarray(dx_m, dtype=float), source.shape)
-        mean, var = self._own_travel(source, dx)
-        at, tau = self._followed(source, dx)
-        mean[at], var[at] = tau, follow_var(tau)
-        return mean, var
+        return self.travel_parts(source, dx_m)[:2]
 
-    def alternative_travel(self, source, dx_m):
-        """A second component of the travel-time density (:func:`flowtrack.costs.link_loglik`'s
-        ``alternative``): for the sources :meth:`travel` predicts from their leaders, their
-        own prediction with weight :data:`OWN_WEIGHT`; None where no source follows.
+    def travel_parts(self, source, dx_m):
+        """:meth:`travel`, and its second part (:func:`flowtrack.graph.travel_parts`): for
+        the sources predicted from their leaders, their own prediction with weight
+        :data:`OWN_WEIGHT`; None where no source follows.
 
-        Returns (mean s, variance s², log weight; −inf where there is none) or None.
+        Returns mean (s), variance (s²), and (mean s, variance s², log weight; −inf where
+        there is no second part) or None.
         """
         source = np.atleast_1d(source)
         dx = np.broadcast_to(np.asarray(dx_m, dtype=float), source.shape)
-        at, _ = self._followed(source, dx)
+        own_mean, own_var = self._own_travel(source, dx)
+        at, tau = self._followed(source, dx)
         if at.size == 0:
-            return None
-        mean, var = np.zeros(source.shape), np.ones(source.shape)
-        mean[at], var[at] = self._own_travel(source[at], dx[at])
+            return own_mean, own_var, None
+        mean, var = own_mean.copy(), own_var.copy()
+        mean[at], var[at] = tau, follow_var(tau)
         log_weight = np.full(source.shape, -np.inf)
         log_weight[at] = np.log(OWN_WEIGHT)
-        return mean, var, log_weight
+        return mean, var, (own_mean, own_var, log_weight)
 
     def _followed(self, source, dx):
         """The positions of the sources predicted from their leaders over ``dx``, and the
