@@ -42,7 +42,8 @@ case ``15m``, fault seeds 1–2) when ``../shared`` holds the data. Four measure
     trajectory interpolated). The leader is the nearest vehicle ahead in the same lane at the
     second of the hop's start. Median and 90th percentile of the absolute errors.
 ``leaders``
-    On the ``stopgo`` and NGSIM cases: over the truth vehicles' detections whose speed is
+    On the ``stopgo`` and NGSIM cases: over the truth vehicles' detections whose speed (the
+    truth-made predictor's with following, on the default's clock-corrected detections) is
     below ``predictors.FOLLOW_SPEED_MPS``, the share that
     :class:`flowtrack.predictors.LeaderPaths` (from the truth labels, each detection's most
     probable lane) gives a leader, the share of those whose true leader is known (as in
@@ -329,20 +330,15 @@ def summarise_queue(hops: pd.DataFrame) -> pd.DataFrame:
     )
 
 
-def leader_agreement(case: Case) -> dict:
+def leader_agreement(case: Case, features, following) -> dict:
     """How often the tracker's leader (:class:`flowtrack.predictors.LeaderPaths`, made from
-    the truth labels) is the true one, over the detections that would follow it."""
-    from flowtrack.costs import LinkModel
-    from flowtrack.features import detection_features, local_speed
-    from flowtrack.predictors import FOLLOW_SPEED_MPS, LeaderPaths, TrackPredictor
+    the truth labels: ``following``, the truth-made predictor with following over
+    ``features``) is the true one, over the detections that would follow it."""
+    from flowtrack.predictors import FOLLOW_SPEED_MPS, LeaderPaths
 
-    features = detection_features(case.detections, case.layout)
-    model = LinkModel(follow_speed_mps=FOLLOW_SPEED_MPS)
-    speed = local_speed(features, v_min_mps=model.v_min_mps, v_max_mps=model.v_max_mps)
-    predictor = TrackPredictor(features, case.layout, model, case.labels, speed_mps=speed)
-    lane = predictor.lane_prob(np.arange(len(features))).argmax(axis=1)
+    lane = following.lane_prob(np.arange(len(features))).argmax(axis=1)
     found = LeaderPaths(features, case.labels, lane).leader
-    slow = np.flatnonzero((case.labels >= 0) & (predictor.speed_mps < FOLLOW_SPEED_MPS))
+    slow = np.flatnonzero((case.labels >= 0) & (following.speed_mps < FOLLOW_SPEED_MPS))
     label_of = pd.Series(case.labels, index=case.names)
     label_of = label_of[label_of >= 0].groupby(level=0).first()
     t = features["t_on"].to_numpy()[slow]
@@ -389,7 +385,9 @@ def main(argv=None) -> int:
         if scenario in QUEUE_CASES:
             table = queue_table(case, features, own, following, newell)
             hops.append(table.assign(case=scenario, seed=seed))
-            agreement.append({"case": scenario, "seed": seed, **leader_agreement(case)})
+            agreement.append(
+                {"case": scenario, "seed": seed, **leader_agreement(case, features, following)}
+            )
         print(f"{scenario} seed {seed}: {rows}", flush=True)
     oracle = pd.DataFrame(oracle)
     terms = pd.DataFrame(terms)
