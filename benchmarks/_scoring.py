@@ -10,7 +10,6 @@ import numpy as np
 import pandas as pd
 
 from flowtrack.compare import SCORES
-from flowtrack.predictors import FOLLOW_SPEED_MPS
 
 COLUMNS = ["detections", *SCORES, "seconds"]
 """What a run's row holds besides its case keys and method, in table order."""
@@ -23,7 +22,7 @@ VARIANTS = {
     "flow-4pass": ("flow", {"n_passes": 4}),
     "flow-one-offset": ("flow", {"clock_memory": None}),
     "flow-no-exchanges": ("flow", {"exchanges": False}),
-    "flow-follow": ("flow", {"model": {"follow_speed_mps": FOLLOW_SPEED_MPS}}),
+    "flow-no-follow": ("flow", {"model": {"follow_speed_mps": 0.0}}),
     "flow-break-1e-4": ("flow", {"model": {"p_break": 1e-4}}),
     "flow-break-1e-2": ("flow", {"model": {"p_break": 1e-2}}),
     "km-break-1e-3": ("km", {"model": {"p_break": 1e-3}}),
@@ -35,8 +34,8 @@ prior) differs; ``flow-1pass``, ``flow-2pass`` and ``flow-4pass`` are the flow w
 numbers of re-weighting sweeps than its three, to show what each buys; ``flow-one-offset``
 the flow with one clock offset per sensor (no moving offsets, :mod:`flowtrack.clocks`);
 ``flow-no-exchanges`` the flow without the tail exchanges in its last sweep
-(:mod:`flowtrack.exchanges`); ``flow-follow`` the flow with slow vehicles predicted from their
-leaders' tracks (``LinkModel.follow_speed_mps`` 15 m/s, ``FOLLOW_SPEED_MPS``);
+(:mod:`flowtrack.exchanges`); ``flow-no-follow`` the flow without predicting slow vehicles from
+their leaders' tracks (``LinkModel.follow_speed_mps`` 0, not its 15 m/s);
 ``flow-break-*`` and ``km-break-*`` a method with another break
 prior (``LinkModel.p_break``; the flow's default is 1e-3, KM's
 :data:`flowtrack.km.KM_P_BREAK`), a ``model`` dict being the :class:`LinkModel` defaults

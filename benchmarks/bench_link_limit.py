@@ -10,10 +10,11 @@ case ``15m``, fault seeds 1–2) when ``../shared`` holds the data. Four measure
 
 ``oracle``
     Each case is tracked by :class:`flowtrack.flow.FlowTracker` (one window over the case,
-    the default sweeps), and by the same with slow vehicles predicted from their leaders'
-    tracks (``LinkModel.follow_speed_mps`` = ``predictors.FOLLOW_SPEED_MPS``). Then once more, on
-    the default's clock-corrected detections, with one pass costed from the *truth*: a
-    :class:`flowtrack.predictors.TrackPredictor` made from the truth vehicles' own
+    the default sweeps) without following (``LinkModel.follow_speed_mps`` 0), and by the
+    default, with slow vehicles predicted from their leaders' tracks (below
+    ``costs.FOLLOW_SPEED_MPS``). Then once more, on the first's clock-corrected detections,
+    with one pass costed from the *truth*: a :class:`flowtrack.predictors.TrackPredictor`
+    made from the truth vehicles' own
     detections (kind ``vehicle``), so every link's source has the state that perfect earlier
     decisions would give it; without following (its own state only), and with (its leader's
     truth track). If the re-weighting's own tracks were what held the tracker back, these
@@ -43,8 +44,8 @@ case ``15m``, fault seeds 1–2) when ``../shared`` holds the data. Four measure
     second of the hop's start. Median and 90th percentile of the absolute errors.
 ``leaders``
     On the ``stopgo`` and NGSIM cases: over the truth vehicles' detections whose speed (the
-    truth-made predictor's with following, on the default's clock-corrected detections) is
-    below ``predictors.FOLLOW_SPEED_MPS``, the share that
+    truth-made predictor's with following, on the clock-corrected detections) is
+    below ``costs.FOLLOW_SPEED_MPS``, the share that
     :class:`flowtrack.predictors.LeaderPaths` (from the truth labels, each detection's most
     probable lane) gives a leader, the share of those whose true leader is known (as in
     ``queue``: none where the vehicle ahead is outside the recorded trajectories), and the
@@ -72,7 +73,7 @@ SCENARIOS = ("free", "dense", "stopgo")
 TERMS = ("time", "lane", "occupancy", "strength", "merged", "total")
 SPEED_BINS = (0.0, 1.0, 2.0, 5.0, 10.0, 15.0)
 """True mean speeds (m/s) of the ``queue`` measurement's hops, bin edges (the last, the
-benchmark's following speed ``predictors.FOLLOW_SPEED_MPS``)."""
+benchmark's following speed ``costs.FOLLOW_SPEED_MPS``)."""
 SPEED_LABELS = [f"{a:g}-{b:g}" for a, b in itertools.pairwise(SPEED_BINS)]
 NGSIM_SEEDS = (1, 2)
 """Seeds of the sensor faults on NGSIM at 15 m (``bench_ngsim.py``'s case ``15m``)."""
@@ -127,14 +128,14 @@ def scores(case: Case, features, labels, satellite) -> dict:
 
 
 def oracle_run(case: Case):
-    """The default FlowTracker, the same with following, and the truth-costed passes on the
-    default's features (see the module docstring)."""
+    """The FlowTracker without following, the default (with it), and the truth-costed passes
+    on the first's features (see the module docstring)."""
     from flowtrack.costs import LinkModel
     from flowtrack.features import local_speed
     from flowtrack.flow import FlowTracker, solve_passes
-    from flowtrack.predictors import FOLLOW_SPEED_MPS, TrackPredictor
+    from flowtrack.predictors import TrackPredictor
 
-    model, follower = LinkModel(), LinkModel(follow_speed_mps=FOLLOW_SPEED_MPS)
+    model, follower = LinkModel(follow_speed_mps=0.0), LinkModel()
     tracker = FlowTracker(model=model).fit(case.detections, case.sensors)
     following_flow = FlowTracker(model=follower).fit(case.detections, case.sensors)
     features = tracker.features_
@@ -334,7 +335,8 @@ def leader_agreement(case: Case, features, following) -> dict:
     """How often the tracker's leader (:class:`flowtrack.predictors.LeaderPaths`, made from
     the truth labels: ``following``, the truth-made predictor with following over
     ``features``) is the true one, over the detections that would follow it."""
-    from flowtrack.predictors import FOLLOW_SPEED_MPS, LeaderPaths
+    from flowtrack.costs import FOLLOW_SPEED_MPS
+    from flowtrack.predictors import LeaderPaths
 
     lane = following.lane_prob(np.arange(len(features))).argmax(axis=1)
     found = LeaderPaths(features, case.labels, lane).leader

@@ -10,8 +10,8 @@ of ``--jobs 2`` is counted: the peak of this process plus the worker's):
   solve, summed over windows) / result tables / write, per-window statistics, peak memory,
   and, after the timing, IDF1 and track accuracy against the case's truth (detection level);
   the defaults, one clock offset per sensor (``one-offset``), one pass without clocks
-  (``one-pass``) and the defaults without tail exchanges (``no-exchanges``), or those of
-  ``--variants`` (also ``follow``: following the vehicle ahead); and the KM
+  (``one-pass``), the defaults without tail exchanges (``no-exchanges``) and without
+  following the vehicle ahead (``no-follow``), or those of ``--variants``; and the KM
   baseline (``solve.tracker("km")``) end to end on the same case.
   ``--big`` adds a 4,600 s case of about 1.0 M detections.
 - ``scaling``: the first T seconds of the big case, T chosen for 1e3 … 1e6 detections;
@@ -21,7 +21,8 @@ of ``--jobs 2`` is counted: the peak of this process plus the worker's):
   between the two grids and against one window over everything.
 - ``shift-small`` (only when asked for): the same on the small case of
   ``tests/test_windows.py`` (5 min of ``stopgo`` on 400 m) for simulator seeds 1–5 (the
-  test's is 3), following off and at ``predictors.FOLLOW_SPEED_MPS``; simulated in memory.
+  test's is 3), following off and at ``costs.FOLLOW_SPEED_MPS`` (the default); simulated in
+  memory.
 
 Cases are simulated into ``--data`` (default /tmp/flowtrack-windows) when absent, never into
 the repository. Prints tables and writes ``benchmarks/results/bench_windows.json``.
@@ -33,10 +34,8 @@ Usage::
     PYTHONPATH=src nice python benchmarks/bench_windows.py --only hour --jobs 1 2
     PYTHONPATH=src nice python benchmarks/bench_windows.py --only shift --p-break 1e-4 \
         -o benchmarks/results/bench_windows_shift_break.json
-    PYTHONPATH=src nice python benchmarks/bench_windows.py --only shift --follow-speed 15 \
-        -o benchmarks/results/bench_windows_shift_follow.json
-    PYTHONPATH=src nice python benchmarks/bench_windows.py --only hour --variants default \
-        follow --jobs 1 --repeat 1 -o benchmarks/results/bench_windows_hour_follow.json
+    PYTHONPATH=src nice python benchmarks/bench_windows.py --only shift --follow-speed 0 \
+        -o benchmarks/results/bench_windows_shift_no_follow.json
     PYTHONPATH=src nice python benchmarks/bench_windows.py --only shift-small \
         -o benchmarks/results/bench_windows_shift_small.json
 """
@@ -127,18 +126,17 @@ VARIANTS = {
     "one-pass": {"n_passes": 1, "calibrate_clocks": False},
     # The defaults without the tail exchanges after the last pass (flowtrack.exchanges).
     "no-exchanges": {"exchanges": False},
-    # Slow vehicles predicted from their leaders' tracks (flowtrack solve --follow).
-    "follow": {"follow": True},
+    # Slow vehicles not predicted from their leaders' tracks (flowtrack solve --no-follow).
+    "no-follow": {"model": {"follow_speed_mps": 0.0}},
 }
-"""``WindowedFlowTracker`` settings of the ``hour`` variants; ``follow`` sets the model's
-``follow_speed_mps`` to ``predictors.FOLLOW_SPEED_MPS``."""
+"""``WindowedFlowTracker`` settings of the ``hour`` variants; a ``model`` dict is the
+:class:`LinkModel` defaults with those values."""
 
 
 def run_end_to_end(folder: str, jobs: int, out: str, variant: str = "default") -> dict:
     """Read, track, write; per-stage wall times (s) and peak memory (MiB)."""
     from flowtrack import io
     from flowtrack.costs import LinkModel
-    from flowtrack.predictors import FOLLOW_SPEED_MPS
     from flowtrack.windows import WindowedFlowTracker
 
     start = time.perf_counter()
@@ -146,8 +144,8 @@ def run_end_to_end(folder: str, jobs: int, out: str, variant: str = "default") -
     detections = io.read_detections(Path(folder) / "detections.csv", sensors)
     read = time.perf_counter()
     settings = dict(VARIANTS[variant])
-    if settings.pop("follow", False):
-        settings["model"] = LinkModel(follow_speed_mps=FOLLOW_SPEED_MPS)
+    if "model" in settings:
+        settings["model"] = LinkModel(**settings["model"])
     tracker = WindowedFlowTracker(n_jobs=jobs, **settings).fit(detections, sensors)
     fitted = time.perf_counter()
     io.write_result(out, tracker.result_)
@@ -280,8 +278,7 @@ SMALL_SEEDS = (1, 2, 3, 4, 5)
 def small_shifts(seed: int) -> list[dict]:
     """The grid shift (default sweeps) on the test's small ``stopgo`` case of ``seed``,
     following off and on."""
-    from flowtrack.costs import LinkModel
-    from flowtrack.predictors import FOLLOW_SPEED_MPS
+    from flowtrack.costs import FOLLOW_SPEED_MPS, LinkModel
     from flowtrack.simulate import simulate
     from flowtrack.windows import WINDOW_S, WindowedFlowTracker, assignment_changes
 
@@ -317,8 +314,8 @@ def main(argv=None) -> int:
         "--variants",
         nargs="*",
         choices=list(VARIANTS),
-        default=["default", "one-offset", "one-pass", "no-exchanges"],
-        help=f"hour: the variants to run, of {list(VARIANTS)} (default: all but follow); "
+        default=list(VARIANTS),
+        help=f"hour: the variants to run, of {list(VARIANTS)} (default: all); "
         "'default' with every --jobs, the others with one job",
     )
     parser.add_argument("--big", action="store_true", help="also the 1.0 M-detection case")

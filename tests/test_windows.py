@@ -12,11 +12,10 @@ from conftest import make_scene
 
 from flowtrack import io
 from flowtrack.cli import EXIT_BAD_INPUT, EXIT_OK, main
-from flowtrack.costs import LinkModel
+from flowtrack.costs import FOLLOW_SPEED_MPS, LinkModel
 from flowtrack.flow import FlowTracker
 from flowtrack.graph import EdgeKind, build_graph
 from flowtrack.layout import Layout
-from flowtrack.predictors import FOLLOW_SPEED_MPS
 from flowtrack.simulate import simulate
 from flowtrack.solvers import solve_flow
 from flowtrack.windows import WindowedFlowTracker, _share, assignment_changes, window_grid
@@ -197,17 +196,18 @@ def test_progress_never_steps_back(scene):
 
 @pytest.mark.parametrize(
     "n_passes, follow_speed_mps, shift, to_global",
-    [(1, 0.0, 0.005, 0.005), (3, 0.0, 0.005, 0.01), (3, 15.0, 0.01, 0.01)],
+    [(1, 0.0, 0.005, 0.005), (3, 0.0, 0.005, 0.01), (3, FOLLOW_SPEED_MPS, 0.01, 0.01)],
 )
 def test_grid_shift_changes_few_assignments_on_stopgo(
     stopgo, n_passes, follow_speed_mps, shift, to_global
 ):
     # The issue's 0.5 %, with one sweep (0.22 % here; 0.26 % from one window over
-    # everything) and with the default three (0.38 %; 0.52 %; 1.10 % and 1.11 % when the
-    # passes ran inside each window, re-costed from the window's own tracks). With followers
-    # predicted from their leaders' tracks (LinkModel.follow_speed_mps 15 m/s) 0.79 % and
-    # 0.46 %: a track that differs changes its followers' predictions. This seed is one of
-    # the two of five that meet 0.5 % (benchmarks/bench_windows.py --only shift-small).
+    # everything) and with three without following (0.38 %; 0.52 %; 1.10 % and 1.11 % when
+    # the passes ran inside each window, re-costed from the window's own tracks). The
+    # default, with followers predicted from their leaders' tracks, moves 0.79 % and 0.46 %,
+    # held to 1 % here: a track that differs changes its followers' predictions. Without
+    # following this seed is one of the two of five that meet 0.5 %, with it none is
+    # (benchmarks/bench_windows.py --only shift-small).
     sensors, detections, _ = stopgo
     t = detections["t_on"].to_numpy()
     model = LinkModel(follow_speed_mps=follow_speed_mps)
@@ -338,7 +338,7 @@ def test_cli_solve_flow_is_the_windowed_tracker(case_files, tmp_path, capsys):
         (["--clock-memory", "-1"], "--clock-memory must be a number of vehicles >= 0"),
         (["--method", "km", "--clock-memory", "21"], "--clock-memory: only for --method flow"),
         (["--method", "lp", "--no-exchanges"], "--no-exchanges: only for --method flow"),
-        (["--method", "km", "--follow"], "--follow: only for --method flow"),
+        (["--method", "km", "--no-follow"], "--no-follow: only for --method flow"),
     ],
 )
 def test_cli_solve_rejects_bad_options(case_files, tmp_path, capsys, extra, message):
@@ -364,6 +364,6 @@ def test_cli_clock_memory_reaches_the_tracker():
     assert "clock_memory" not in options()
     assert options("--no-exchanges")["exchanges"] is False
     assert "exchanges" not in options()
-    assert options("--follow")["model"].follow_speed_mps == FOLLOW_SPEED_MPS > 0
-    assert "model" not in options()  # the default LinkModel: following off
-    assert LinkModel().follow_speed_mps == 0
+    assert options("--no-follow")["model"].follow_speed_mps == 0
+    assert "model" not in options()  # the default LinkModel: following on
+    assert LinkModel().follow_speed_mps == FOLLOW_SPEED_MPS > 0

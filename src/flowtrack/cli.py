@@ -123,7 +123,6 @@ def _solve_options(args) -> dict:
     """The chosen method's estimator parameters from the command line."""
     from flowtrack import units
     from flowtrack.costs import LinkModel
-    from flowtrack.predictors import FOLLOW_SPEED_MPS
 
     flow_only = {
         "--window": args.window,
@@ -131,7 +130,7 @@ def _solve_options(args) -> dict:
         "--jobs": args.jobs,
         "--clock-memory": args.clock_memory,
         "--no-exchanges": args.no_exchanges or None,
-        "--follow": args.follow or None,
+        "--no-follow": args.no_follow or None,
     }
     if args.method != "flow":
         given = [name for name, value in flow_only.items() if value is not None]
@@ -165,7 +164,7 @@ def _solve_options(args) -> dict:
         "n_jobs": args.jobs or 1,
         **({} if args.clock_memory is None else {"clock_memory": args.clock_memory or None}),
         **({"exchanges": False} if args.no_exchanges else {}),
-        **({"model": LinkModel(follow_speed_mps=FOLLOW_SPEED_MPS)} if args.follow else {}),
+        **({"model": LinkModel(follow_speed_mps=0.0)} if args.no_follow else {}),
     }
 
 
@@ -413,13 +412,13 @@ def build_parser() -> argparse.ArgumentParser:
         "side-by-side traffic",
     )
     p.add_argument(
-        "--follow",
+        "--no-follow",
         action="store_true",
-        help="flow: predict vehicles slower than 15 m/s mostly from the track of the vehicle "
-        "ahead (Newell's car-following model, LinkModel.follow_speed_mps): more accurate in "
-        "congestion, on the simulator's stop-and-go and on real NGSIM traffic, the same in "
-        "free flow, but the result moves more with the window grid (benchmarks/README.md); "
-        "off by default",
+        help="flow: do not predict vehicles slower than 15 m/s from the track of the vehicle "
+        "ahead (Newell's car-following model, LinkModel.follow_speed_mps, on by default): "
+        "following is more accurate in congestion, on the simulator's stop-and-go and on real "
+        "NGSIM traffic, the same in free flow, but the result moves more with the window grid "
+        "(benchmarks/README.md)",
     )
     p.add_argument(
         "--motion",

@@ -70,6 +70,13 @@ from flowtrack.features import EFFECTIVE_LENGTH_M
 from flowtrack.layout import Layout, line_bounds_lane
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
+
+FOLLOW_SPEED_MPS = 15.0
+"""The default ``LinkModel.follow_speed_mps``, m/s: chosen ad hoc on ``bench_accuracy``'s
+``stopgo`` cases, seeds 1–3, among 10, 15, 20 and 45 m/s, with an earlier spread of
+:data:`flowtrack.predictors.FOLLOW_SD_S` and the leader's prediction alone (those runs are not
+kept)."""
+
 _LOG_TIME_PARTS = float(np.log(3.0))
 """log of the number of parts of :func:`time_loglik` (Gaussian, clock outlier, stop/restart):
 their sum reaches a level only if one part reaches a third of it."""
@@ -138,12 +145,12 @@ class LinkModel:
     p_break : float
         Probability that a track starts or ends away from the road's ends and the window's
         edges (a vehicle lost for longer than the skip limit). Default 1e-3 for the flow
-        trackers. Dearer breaks score higher on ``stopgo`` (IDF1 0.823 at 1e-4, 0.817 at
-        1e-3, 0.780 at 1e-2 on ``bench_accuracy``'s cases, variants ``flow-break-1e-4`` and
-        ``flow-break-1e-2``; 0.866 against 0.857 on seeds 4–7; ``free`` and ``dense``
+        trackers. Dearer breaks score higher on ``stopgo`` (IDF1 0.863 at 1e-4, 0.845 at
+        1e-3, 0.806 at 1e-2 on ``bench_accuracy``'s cases, variants ``flow-break-1e-4`` and
+        ``flow-break-1e-2``; 0.898 against 0.893 on seeds 4–7; ``free`` and ``dense``
         alike at 1e-4, 0.993 and 0.990 at 1e-2) but tie the windows' decisions together: at
-        1e-4 moving the grid by half a window changes 0.75 % of the assignments on
-        ``bench_windows``' 10-min ``stopgo`` case against 0.29 %, 0.37 % against 0.12 % with
+        1e-4 moving the grid by half a window changes 0.86 % of the assignments on
+        ``bench_windows``' 10-min ``stopgo`` case against 0.42 %, 0.37 % against 0.12 % with
         one sweep (``bench_windows_shift_break.json`` against ``bench_windows.json``), and
         with one sweep ``tests/test_windows.py``'s case goes past the 0.5 % it holds (0.54 %,
         at commit 0dc874e). The KM baseline prices breaks at its own best,
@@ -194,11 +201,11 @@ class LinkModel:
         Below this speed a tracked vehicle with a leader is predicted to follow it, m/s:
         when the re-weighting costs links from tracks
         (:class:`flowtrack.predictors.TrackPredictor`), its travel times are mostly its
-        leader's one jam spacing further on (Newell's car-following model). Default 0: off.
-        At :data:`flowtrack.predictors.FOLLOW_SPEED_MPS` (15 m/s; ``flowtrack solve
-        --follow``) it gains on the simulator's stop-and-go and on real NGSIM traffic and
-        leaves free and dense flow as they were (``benchmarks/README.md``), but the result
-        moves more with the window grid.
+        leader's one jam spacing further on (Newell's car-following model). Default
+        :data:`FOLLOW_SPEED_MPS`; 0 turns following off (``flowtrack solve --no-follow``).
+        Following gains on the simulator's stop-and-go and on real NGSIM traffic and leaves
+        free and dense flow as they were, but the result moves more with the window grid
+        (``benchmarks/README.md``, "Following the vehicle ahead").
     v_min_mps, v_max_mps : float
         Feasible speeds, m/s (0.3–45): links implying other speeds are not considered.
     """
@@ -235,7 +242,7 @@ class LinkModel:
     p_signature_outlier: float = 0.03
     p_merged: float = 0.01
     merged_min_speed_mps: float = 15.0
-    follow_speed_mps: float = 0.0
+    follow_speed_mps: float = FOLLOW_SPEED_MPS
     v_min_mps: float = 0.3
     v_max_mps: float = 45.0
 
@@ -244,7 +251,8 @@ class LinkModel:
             raise ValueError(
                 f"follow_speed_mps ({self.follow_speed_mps}) above merged_min_speed_mps "
                 f"({self.merged_min_speed_mps}): a follower's merged reading would be scored "
-                "from its leader's prediction alone"
+                "from its leader's prediction alone; lower follow_speed_mps too (0 turns "
+                "following off)"
             )
 
     def to_dict(self) -> dict[str, float]:
@@ -726,7 +734,7 @@ def link_loglik(
     −inf where none) is a second travel prediction: there the time term is the mixture
     ``(1 − w) · time(mean_s, var_s2) + w · time(alternative)``; the merged reading keeps the
     first prediction (the trackers' alternatives are for followers, slower than
-    ``follow_speed_mps``, which ``--follow`` sets no higher than ``merged_min_speed_mps``).
+    ``follow_speed_mps``, which ``LinkModel`` keeps no higher than ``merged_min_speed_mps``).
     """
     time = time_loglik(model, dt_s, mean_s, var_s2, n_timing, dx_m)
     if alternative is not None:

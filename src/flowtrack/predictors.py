@@ -48,12 +48,6 @@ JAM_SPACING_M = 6.5
 """Newell's jam spacing, m: front to front of two cars stopped in a queue (a car's ~4.5 m and
 the ~2 m gap the simulator's IDM keeps, ``min_gap_m``). A GUESS for real traffic."""
 
-FOLLOW_SPEED_MPS = 15.0
-"""The ``LinkModel.follow_speed_mps`` that turns following on (``flowtrack solve --follow``,
-the benchmarks' ``flow-follow``): chosen ad hoc on ``bench_accuracy``'s ``stopgo`` cases,
-seeds 1–3, among 10, 15, 20 and 45 m/s, with the earlier spread of :data:`FOLLOW_SD_S` and
-the leader's prediction alone (those runs are not kept)."""
-
 FOLLOW_SD_S, FOLLOW_CV, FOLLOW_STOP_PER_S = 0.1, 0.2, 0.04
 """Spread of a travel time ``τ`` predicted from the leader's track (:func:`follow_var`):
 ``0.1 s ⊕ 20 % of τ ⊕ 0.04 τ²/s``. The leader's passing times are interpolated between its
@@ -63,7 +57,7 @@ second above 5 m/s and by seconds below 2 m/s (``benchmarks/bench_link_limit.py`
 ``queue``). The wrong leaders and swapped tails of a solution's tracks are left to the time
 term's stop component and to the own prediction kept beside it (:data:`OWN_WEIGHT`). Chosen
 ad hoc among eight such spreads, for the leader's prediction alone (before the own one was
-kept), by the windowed ``flow-follow`` on ``bench_accuracy``'s ``stopgo`` seeds 1–3 and
+kept), by the windowed flow with following on ``bench_accuracy``'s ``stopgo`` seeds 1–3 and
 ``bench_ngsim``'s ``15m`` seeds 1–2 (those runs are not kept); ``stopgo`` seeds 4–7 and
 NGSIM at 8 m were not used. The earlier ``1 s ⊕ 20 %`` lost on NGSIM, where most slow hops
 are at 5–15 m/s and the vehicle's own state already predicts them to a tenth of a
