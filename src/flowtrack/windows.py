@@ -17,12 +17,13 @@ window's own previous pass. There, a window's end cut the tracks every pass read
 passes moved the result with the grid: 0.83 % of the assignments on the 10 min ``stopgo``
 case against 0.12 % with one pass. With sweeps it is 0.29 %, and a windowed run of the
 10-min case is 0.44 % away from one window over everything, against 0.90 % before
-(``benchmarks/bench_windows.py``, ``bench_windows.json``). IDF1 is unchanged within noise
-(``benchmarks/bench_accuracy.py``): on ``stopgo``, 0.817 against 0.822 on seeds 1–3 and
-0.857 against 0.854 on seeds 4–7 (``bench_accuracy_heldout.json``); ``free`` and ``dense``
-are the same to 1e-4. The time is about the same (the hour's default run, once each back to
-back: 104.9 s against 102.9 s, commands in ``benchmarks/README.md``): no window reuses the
-links of an earlier pass, but no window builds two track predictors either.
+(``benchmarks/bench_windows.py``; without following, ``bench_windows_shift_no_follow.json``).
+IDF1 was unchanged within noise (``benchmarks/bench_accuracy.py``, without following): on
+``stopgo``, 0.817 against 0.822 on seeds 1–3 and 0.857 against 0.854 on seeds 4–7;
+``free`` and ``dense`` the same to 1e-4. The time was about the same (the hour's default
+run, once each back to back: 104.9 s against 102.9 s, commands in ``benchmarks/README.md``):
+no window reuses the links of an earlier pass, but no window builds two track predictors
+either.
 
 Clocks. A sensor's clock offset belongs to the sensor, not to a window: it changes only at
 the sensor's NTP polls, minutes apart; estimated per window from a minute of tracks it is
@@ -85,18 +86,20 @@ label for label (tested). The speed prior (:func:`flowtrack.features.local_speed
 once over all the data, so a detection's links are priced alike in every window and on
 every grid. How much moving the grid changes is measured by
 ``benchmarks/bench_windows.py`` (the 10 min ``stopgo`` case) and held by
-``tests/test_windows.py`` (a 5 min one): the issue's 0.5 %, with one sweep and with the
-default three. The sweeps do not converge: on the test's case 16 % and then 12 % of the
-detections change track from one sweep to the next (``sweeps_``; the command is in the
-README), so a fourth sweep changes the result again; it does not improve it (IDF1 0.9949 /
-0.9942 / 0.8174 against 0.9956 / 0.9946 / 0.8173 on ``free`` / ``dense`` / ``stopgo``,
-variant ``flow-4pass`` in ``bench_accuracy_passes.json``). Predicting slow vehicles from
-their leaders' tracks (``LinkModel.follow_speed_mps``) ties a queue's tracks together, so a
-track that differs between two grids changes its followers' costs in the next sweep: the
-10-min case's shift is then 0.42 %, 0.52 % and 0.57 % from one window over everything
-(``bench_windows_shift_follow.json``), and the test's case's 0.79 %, over the 0.5 %. Small
-cases move more in general: the test's 5-min case with four other simulator seeds moves
-0.50–2.23 % with following off, 0.74–2.45 % with it (``bench_windows_shift_small.json``).
+``tests/test_windows.py`` (a 5 min one): the issue's 0.5 % with one sweep and with three
+without following. The sweeps do not converge: on the test's case 20 % and then 15 % of the
+detections change track from one sweep to the next (16 % and 12 % without following;
+``sweeps_``; the command is in the README), so a fourth sweep changes the result again; on
+``stopgo`` it still gains a little (IDF1 0.8482 against 0.8452; 0.9949 / 0.9942 against
+0.9956 / 0.9946 on ``free`` / ``dense``, variant ``flow-4pass`` in
+``bench_accuracy_passes.json``). Predicting slow vehicles from their leaders' tracks
+(``LinkModel.follow_speed_mps``, on by default) ties a queue's tracks together, so a track
+that differs between two grids changes its followers' costs in the next sweep: the 10-min
+case's shift is 0.42 % with it and 0.29 % without (``bench_windows.json``,
+``bench_windows_shift_no_follow.json``), the test's case's 0.79 % against 0.38 %, over the
+0.5 %. Small cases move more in general: the test's 5-min case with four other simulator
+seeds moves 0.50–2.23 % without following, 0.74–2.45 % with it
+(``bench_windows_shift_small.json``).
 
 Parallel windows. With ``n_jobs = 2`` a forked worker solves the second half of the grid
 speculatively, starting with nothing carried, while this process solves the first half. The
