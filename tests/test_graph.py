@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import itertools
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
 import pytest
 from conftest import make_scene
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from flowtrack import costs, graph, satellites
 from flowtrack.costs import LinkModel
@@ -343,3 +346,45 @@ def test_split_occupancy_joins_same_side_parts_at_half_weight():
     assert np.log(0.25) < log_weight[0] <= np.log(0.5)
     # The parts at b0 report opposite sides: as likely two vehicles in the two lanes.
     assert np.isnan(joined[1:]).all() and np.isneginf(log_weight[1:]).all()
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    dx=st.floats(5.0, 60.0),
+    means=st.tuples(st.floats(0.3, 60.0), st.floats(0.3, 60.0)),
+    sds=st.tuples(st.floats(0.01, 8.0), st.floats(0.01, 8.0)),
+    weight=st.floats(0.01, 0.99),
+    below_peak=st.floats(0.0, 8.0),
+    twin_outlier=st.booleans(),
+)
+def test_the_mixture_window_holds_every_time_the_mixed_time_term_reaches(
+    dx, means, sds, weight, below_peak, twin_outlier
+):
+    """The candidate search's window for a follower (its leader's prediction mixed with its
+    own, ``travel_parts``) holds every travel time whose mixed time term reaches the level,
+    the level taken from just below the mixture's peak to far down its tails, where both
+    parts can be needed at once. ``twin_outlier``: a clock-outlier part as likely and as
+    narrow as the Gaussian, so that four parts can carry the mixture at once."""
+    model = LinkModel()
+    if twin_outlier:
+        model = replace(model, p_time_outlier=0.5, sigma_time_outlier_s=1e-3)
+    mean, other_mean = np.array([means[0]]), np.array([means[1]])
+    var, other_var = np.array([sds[0] ** 2]), np.array([sds[1] ** 2])
+    other = (other_mean, other_var, np.array([np.log(weight)]))
+    dt = np.unique(
+        np.concatenate(
+            [
+                np.linspace(1e-3, 3.0 * max(means) + 10.0 * max(sds), 40001),
+                *(m + s * np.linspace(-6.0, 6.0, 2001) for m, s in zip(means, sds, strict=True)),
+            ]
+        )
+    )
+    dt = dt[dt > 0]
+    n = dt.size
+    term = costs.time_loglik(model, dt, np.repeat(mean, n), np.repeat(var, n), 2, dx)
+    parts = tuple(np.repeat(p, n) for p in other)
+    term = costs._mixed_time(model, term, dt, parts, 2, np.full(n, dx))
+    need = np.array([term.max() - below_peak])
+    lo, hi = graph._mixture_window(model, np.array([dx]), mean, var, other, need)
+    reached = dt[term >= need[0]]
+    assert reached.size and lo[0] <= reached.min() and reached.max() <= hi[0]

@@ -596,21 +596,7 @@ def _candidate_links(
         need = (
             exit_loglik[q_src] + entry_floor - sig_bound - costs.detect_loglik(model, miss[q_pair])
         )
-        mixed = np.zeros(0, dtype=np.int64)
-        if other is not None:
-            mixed = np.flatnonzero(np.isfinite(other[2]))
-        # A mixture (1 − w)·a + w·b reaches e^need only if one of its parts reaches half of it:
-        # the union of each part's window at that share.
-        log_w = other[2][mixed] if mixed.size else np.zeros(0)
-        need_main = need.copy()
-        with np.errstate(divide="ignore"):
-            need_main[mixed] -= np.log(2.0) + np.log1p(-np.exp(log_w))
-        lo, hi = _travel_window(model, dx, mean, var, need_main)
-        if mixed.size:
-            o_mean, o_var = other[0][mixed], other[1][mixed]
-            o_need = need[mixed] - np.log(2.0) - log_w
-            o_lo, o_hi = _travel_window(model, dx[mixed], o_mean, o_var, o_need)
-            lo[mixed], hi[mixed] = np.fmin(lo[mixed], o_lo), np.fmax(hi[mixed], o_hi)
+        lo, hi = _mixture_window(model, dx, mean, var, other, need)
         lo = np.maximum(lo, lo_hard[q_pair])
         hi = np.minimum(hi, hi_hard[q_pair])
         open_ = np.isfinite(lo) & np.isfinite(hi) & (lo <= hi)
@@ -642,6 +628,28 @@ def _candidate_links(
         pair = q_pair[q]
         other_q = None if other is None else tuple(part[q] for part in other)
         yield q_src[q], tgt, miss[pair], kind[pair], (mean[q], var[q], other_q)
+
+
+def _mixture_window(model, dx, mean, var, other, need):
+    """Travel times (s) where the time term of a prediction ``mean``, ``var`` (s, s²) over
+    ``dx`` (m), mixed with its second part ``other`` where it has one (:func:`travel_parts`),
+    can reach ``need`` (nats): (lo, hi), NaN where it cannot."""
+    lo, hi = _travel_window(model, dx, mean, var, need)
+    if other is None:
+        return lo, hi
+    mixed = np.flatnonzero(np.isfinite(other[2]))
+    if mixed.size == 0:
+        return lo, hi
+    # A mixture (1 − w)·a + w·b reaches e^need only if one of its parts reaches half of it:
+    # the union of each part's window at that share.
+    log_w = other[2][mixed]
+    with np.errstate(divide="ignore"):
+        main_need = need[mixed] - np.log(2.0) - np.log1p(-np.exp(log_w))
+    m_lo, m_hi = _travel_window(model, dx[mixed], mean[mixed], var[mixed], main_need)
+    o_need = need[mixed] - np.log(2.0) - log_w
+    o_lo, o_hi = _travel_window(model, dx[mixed], other[0][mixed], other[1][mixed], o_need)
+    lo[mixed], hi[mixed] = np.fmin(m_lo, o_lo), np.fmax(m_hi, o_hi)
+    return lo, hi
 
 
 def _travel_window(model, dx, mean, var, need):
