@@ -297,7 +297,7 @@ def queue_table(case: Case, features, predictor, following, newell: NewellTimes)
     a, b, dx, speed = a[keep], b[keep], dx[keep], speed[keep]
     mean, var = predictor.travel(a, dx)
     follows = np.zeros(a.size, dtype=bool)
-    follows[following._followed(a, dx)[0]] = True
+    follows[following.followed(a, dx)[0]] = True
     f_mean, f_var = following.travel(a, dx)
     return pd.DataFrame(
         {
@@ -332,14 +332,12 @@ def summarise_queue(hops: pd.DataFrame) -> pd.DataFrame:
 
 
 def leader_agreement(case: Case, features, following) -> dict:
-    """How often the tracker's leader (:class:`flowtrack.predictors.LeaderPaths`, made from
-    the truth labels: ``following``, the truth-made predictor with following over
-    ``features``) is the true one, over the detections that would follow it."""
+    """How often the tracker's leader (:class:`flowtrack.predictors.LeaderPaths` of
+    ``following``, the truth-made predictor with following over ``features``) is the true
+    one, over the detections that would follow it."""
     from flowtrack.costs import FOLLOW_SPEED_MPS
-    from flowtrack.predictors import LeaderPaths
 
-    lane = following.lane_prob(np.arange(len(features))).argmax(axis=1)
-    found = LeaderPaths(features, case.labels, lane).leader
+    found = following.leaders.leader
     slow = np.flatnonzero((case.labels >= 0) & (following.speed_mps < FOLLOW_SPEED_MPS))
     label_of = pd.Series(case.labels, index=case.names)
     label_of = label_of[label_of >= 0].groupby(level=0).first()

@@ -219,6 +219,17 @@ def run_scaling(folder: str, size: float) -> dict:
     }
 
 
+def two_grids(detections, sensors, **settings):
+    """``WindowedFlowTracker(**settings)`` fitted on the default grid and on the grid moved
+    by half a window: (base, shifted)."""
+    from flowtrack.windows import WINDOW_S, WindowedFlowTracker
+
+    origin = float(detections["t_on"].min()) + settings.get("window_s", WINDOW_S) / 2
+    base = WindowedFlowTracker(**settings).fit(detections, sensors)
+    shifted = WindowedFlowTracker(origin_s=origin, **settings).fit(detections, sensors)
+    return base, shifted
+
+
 def run_shift(
     folder: str, n_passes: int, p_break: float | None = None, follow_speed: float | None = None
 ) -> dict:
@@ -227,7 +238,7 @@ def run_shift(
     ``LinkModel.follow_speed_mps``."""
     from flowtrack import io
     from flowtrack.costs import LinkModel
-    from flowtrack.windows import WINDOW_S, WindowedFlowTracker, assignment_changes
+    from flowtrack.windows import WindowedFlowTracker, assignment_changes
 
     sensors = io.read_sensors(Path(folder) / "sensors.csv")
     detections = io.read_detections(Path(folder) / "detections.csv", sensors)
@@ -237,11 +248,7 @@ def run_shift(
         model = replace(model, p_break=p_break)
     if follow_speed is not None:
         model = replace(model, follow_speed_mps=follow_speed)
-    base = WindowedFlowTracker(model=model, n_passes=n_passes).fit(detections, sensors)
-    shifted = WindowedFlowTracker(
-        model=model, n_passes=n_passes, origin_s=float(t.min()) + WINDOW_S / 2
-    )
-    shifted.fit(detections, sensors)
+    base, shifted = two_grids(detections, sensors, model=model, n_passes=n_passes)
     whole = WindowedFlowTracker(model=model, n_passes=n_passes, window_s=1e7)
     whole.fit(detections, sensors)
 
@@ -280,7 +287,7 @@ def small_shifts(seed: int) -> list[dict]:
     following off and on."""
     from flowtrack.costs import FOLLOW_SPEED_MPS, LinkModel
     from flowtrack.simulate import simulate
-    from flowtrack.windows import WINDOW_S, WindowedFlowTracker, assignment_changes
+    from flowtrack.windows import assignment_changes
 
     sim = simulate(scenario="stopgo", duration_s=300.0, road={"length_m": 400.0}, seed=seed)
     detections, sensors = sim.detections, sim.sensors
@@ -288,9 +295,7 @@ def small_shifts(seed: int) -> list[dict]:
     rows = []
     for follow in (0.0, FOLLOW_SPEED_MPS):
         model = LinkModel(follow_speed_mps=follow)
-        base = WindowedFlowTracker(model=model).fit(detections, sensors)
-        shifted = WindowedFlowTracker(model=model, origin_s=float(t.min()) + WINDOW_S / 2)
-        shifted.fit(detections, sensors)
+        base, shifted = two_grids(detections, sensors, model=model)
         changed = assignment_changes(
             base.labels_, shifted.labels_, t, base.satellite_, shifted.satellite_
         )

@@ -634,21 +634,19 @@ def _mixture_window(model, dx, mean, var, other, need):
     """Travel times (s) where the time term of a prediction ``mean``, ``var`` (s, s²) over
     ``dx`` (m), mixed with its second part ``other`` where it has one (:func:`travel_parts`),
     can reach ``need`` (nats): (lo, hi), NaN where it cannot."""
-    lo, hi = _travel_window(model, dx, mean, var, need)
-    if other is None:
-        return lo, hi
-    mixed = np.flatnonzero(np.isfinite(other[2]))
+    mixed = np.zeros(0, dtype=np.int64) if other is None else np.flatnonzero(np.isfinite(other[2]))
     if mixed.size == 0:
-        return lo, hi
+        return _travel_window(model, dx, mean, var, need)
     # A mixture (1 − w)·a + w·b reaches e^need only if one of its parts reaches half of it:
     # the union of each part's window at that share.
     log_w = other[2][mixed]
+    main_need = np.array(need, dtype=float)
     with np.errstate(divide="ignore"):
-        main_need = need[mixed] - np.log(2.0) - np.log1p(-np.exp(log_w))
-    m_lo, m_hi = _travel_window(model, dx[mixed], mean[mixed], var[mixed], main_need)
+        main_need[mixed] -= np.log(2.0) + np.log1p(-np.exp(log_w))
+    lo, hi = _travel_window(model, dx, mean, var, main_need)
     o_need = need[mixed] - np.log(2.0) - log_w
     o_lo, o_hi = _travel_window(model, dx[mixed], other[0][mixed], other[1][mixed], o_need)
-    lo[mixed], hi[mixed] = np.fmin(m_lo, o_lo), np.fmax(m_hi, o_hi)
+    lo[mixed], hi[mixed] = np.fmin(lo[mixed], o_lo), np.fmax(hi[mixed], o_hi)
     return lo, hi
 
 

@@ -105,6 +105,18 @@ class TrackPredictor:
         (``LinkModel.follow_speed_mps``). False where ``labels`` do not hold whole tracks of every
         vehicle: a window's tracks cut at its end, or a few tracks' alternatives.
 
+    Attributes
+    ----------
+    tracked : bool array (n_detections,)
+        Whether each detection is in a track (predicts from its track's state).
+    speed_mps : array (n_detections,)
+        The track's filtered speed at each tracked detection, the prior elsewhere (m/s).
+    same_as_previous : bool array (n_detections,)
+        Whether each source's predictions equal ``previous``'s.
+    leaders : LeaderPaths or None
+        Each detection's leader and the tracks' passing times, where following is on (else
+        None); :meth:`followed` says which sources use them.
+
     Notes
     -----
     The state at a source is *filtered*, not smoothed: it uses the track's detections up to
@@ -155,7 +167,7 @@ class TrackPredictor:
         self._log_occ_var = np.zeros(n)
         self._line_strength = np.full((n, layout.n_lines), np.nan)
         self._lane_prob = self._prior.lane_prob(np.arange(n)).copy()
-        self._leaders = None
+        self.leaders = None
         if rows.size == 0:
             return
         t = features["t_on"].to_numpy()[rows]
@@ -198,7 +210,7 @@ class TrackPredictor:
                 self._lane_prob[same] = previous._lane_prob[same]
         self._line = features["line"].to_numpy()
         if follow and model.follow_speed_mps > 0:
-            self._leaders = LeaderPaths(features, labels, self._lane_prob.argmax(axis=1))
+            self.leaders = LeaderPaths(features, labels, self._lane_prob.argmax(axis=1))
         # A follower's prediction is its leader's track's: unchanged only if that is too.
         follows = self._follows(np.arange(n))
         if previous is not None:
@@ -207,10 +219,10 @@ class TrackPredictor:
 
     def _follows(self, source):
         """Whether each source's arrivals are predicted from its leader's track."""
-        if self._leaders is None:
+        if self.leaders is None:
             return np.zeros(np.shape(source), dtype=bool)
         slow = self.tracked[source] & (self.speed_mps[source] < self.model.follow_speed_mps)
-        return slow & (self._leaders.leader[source] >= 0)
+        return slow & (self.leaders.leader[source] >= 0)
 
     def travel(self, source, dx_m):
         """Travel time (s) over ``dx_m`` from the source's Kalman state, and its variance (s²).
@@ -235,7 +247,7 @@ class TrackPredictor:
         source = np.atleast_1d(source)
         dx = np.broadcast_to(np.asarray(dx_m, dtype=float), source.shape)
         own_mean, own_var = self._own_travel(source, dx)
-        at, tau = self._followed(source, dx)
+        at, tau = self.followed(source, dx)
         if at.size == 0:
             return own_mean, own_var, None
         mean, var = own_mean.copy(), own_var.copy()
@@ -244,13 +256,13 @@ class TrackPredictor:
         log_weight[at] = np.log(OWN_WEIGHT)
         return mean, var, (own_mean, own_var, log_weight)
 
-    def _followed(self, source, dx):
-        """The positions of the sources predicted from their leaders over ``dx``, and the
-        leaders' travel times (s)."""
+    def followed(self, source, dx):
+        """Which of the ``source`` detections are predicted from their leaders over ``dx``
+        (m): their positions in ``source``, and the leaders' travel times (s)."""
         follows = np.flatnonzero(self._follows(source) & (dx > 0))
         if follows.size == 0:
             return follows, np.zeros(0)
-        tau = self._leaders.travel(source[follows], dx[follows])
+        tau = self.leaders.travel(source[follows], dx[follows])
         ok = np.isfinite(tau)
         return follows[ok], tau[ok]
 
