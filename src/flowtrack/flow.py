@@ -334,8 +334,9 @@ class FlowTracker:
         previous pass's tracks. Default 3; 1 turns re-weighting off.
     calibrate_clocks : bool
         Before the passes, track once without re-weighting, estimate every sensor's clock
-        offset from those tracks (:mod:`flowtrack.clocks`) and remove it from the detection
-        times of the passes and of the result. Default True.
+        offset from those tracks' chains (no satellites are attached in that pass;
+        :mod:`flowtrack.clocks`) and remove it from the detection times of the passes and of
+        the result. Default True.
     clock_memory : int or None
         Vehicles at a sensor over which a clock offset that moves (NTP resets) is followed
         (:func:`flowtrack.clocks.estimate_offsets` ``memory``); None: one offset per
@@ -428,7 +429,7 @@ class FlowTracker:
         self.detection_offsets_ = np.zeros(len(raw))
         stages = []
         if self.calibrate_clocks:
-            first = solve_passes(raw, layout, model, n_passes=1, exchanges=False, **settings)
+            first = solve_passes(raw, layout, model, n_passes=1, finish=False, **settings)
             stages.append(first.passes)
             self.detection_offsets_ = clocks.estimate_offsets(
                 raw, first.chain, layout.n_sensors, self.clock_memory

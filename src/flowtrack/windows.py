@@ -659,8 +659,9 @@ class WindowedFlowTracker:
         :class:`flowtrack.flow.FlowTracker` (only when ``n_passes > 1``). Default True.
     calibrate_clocks : bool
         Before the windows, sweep them once without re-weighting, estimate every sensor's
-        clock offset from all those tracks (:mod:`flowtrack.clocks`) and remove it from the
-        detection times of the windows and of the result. Default True.
+        clock offset from all those tracks' chains (no satellites are attached in that
+        sweep; :mod:`flowtrack.clocks`) and remove it from the detection times of the
+        windows and of the result. Default True.
     clock_memory : int or None
         Vehicles at a sensor over which a clock offset that moves (NTP resets) is followed
         (:func:`flowtrack.clocks.estimate_offsets` ``memory``); None: one offset per
@@ -775,7 +776,8 @@ class WindowedFlowTracker:
         n_sweeps = max(int(self.n_passes), 1) + calibrate
         sweeps, summary = [], []
         if calibrate:
-            first = _problem(raw, layout, *settings, *grid, False)
+            # Only the chains feed the estimate: satellites would be attached for nothing.
+            first = replace(_problem(raw, layout, *settings, *grid, False), finish=False)
             state = self._sweep(first, "clocks", sweeps, summary, n_sweeps, None)
             chain = state.chain_labels()
             self.detection_offsets_ = clocks.estimate_offsets(
