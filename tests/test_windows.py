@@ -93,6 +93,9 @@ def test_one_window_on_simulated_stopgo_is_the_global_optimum(stopgo):
     flow = FlowTracker().fit(detections, sensors)
     windowed = WindowedFlowTracker(window_s=1e4).fit(detections, sensors)
     assert np.array_equal(flow.labels_, windowed.labels_)
+    # Both estimate the clocks from the same bare chains (no satellites in the clock sweep:
+    # attached there, they moved this case's offsets by up to 3e-5 s).
+    assert np.array_equal(flow.detection_offsets_, windowed.detection_offsets_)
 
 
 def test_stitching_invariants_on_a_clean_scene():
