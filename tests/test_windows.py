@@ -94,7 +94,7 @@ def test_one_window_on_simulated_stopgo_is_the_global_optimum(stopgo):
     windowed = WindowedFlowTracker(window_s=1e4).fit(detections, sensors)
     assert np.array_equal(flow.labels_, windowed.labels_)
     # Both estimate the clocks from the same bare chains (no satellites in the clock sweep:
-    # attached there, they moved this case's offsets by up to 3e-5 s).
+    # attached there, they moved this case's offsets).
     assert np.array_equal(flow.detection_offsets_, windowed.detection_offsets_)
 
 

@@ -35,8 +35,9 @@ Measured when this was introduced: the grid shift on the 10 min ``stopgo`` case 
 25.7 s; ``benchmarks/bench_windows.py``); IDF1 on ``stopgo`` from 0.798 to 0.804, on
 ``dense`` from 0.986 to 0.984 (``benchmarks/bench_accuracy.py``). That sweep attaches no
 satellites (only its chains feed the estimate): since it stopped, the hour takes 76.3 s
-against 83.6 s, and the benchmarks' mean IDF1 moves by at most 0.0009 at the default clock faults
-(most cases score the same to 1e-6) and by up to 0.003 with 100–200 ms of clock spread.
+against 83.6 s; of the 257 flow runs in the accuracy benchmarks' JSON files, 214 score the
+same IDF1 as at commit 460b22f to the last digit, and the means move by at most 0.0009 at
+the default clock faults, 0.003 with 100–200 ms of clock spread.
 
 Windows
 -------
