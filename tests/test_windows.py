@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 from conftest import make_scene
 
-from flowtrack import io
+from flowtrack import io, metrics, windows
 from flowtrack.cli import EXIT_BAD_INPUT, EXIT_OK, main
 from flowtrack.costs import FOLLOW_SPEED_MPS, LinkModel
 from flowtrack.flow import FlowTracker
@@ -153,20 +153,58 @@ def test_identity_is_carried_while_slow_vehicles_wait_between_sensors():
     assert assignment_changes(tracker.labels_, flow.labels_, detections["t_on"].to_numpy()) == 0
 
 
-def test_empty_windows_and_empty_input(scene):
+def test_empty_windows_and_empty_input(scene, monkeypatch):
     sensors, _, detections, _ = scene
     late = detections.copy()
     late[["t_on", "t_off"]] += 500.0  # a gap of several windows with no detection
     both = pd.concat([detections, late], ignore_index=True)
     both["det_id"] = [f"d{i}" for i in range(len(both))]
     tracker = WindowedFlowTracker(window_s=20.0, overlap_s=5.0).fit(both, sensors)
-    assert (tracker.windows_["free"] == 0).sum() >= 10
     glob = FlowTracker().fit(both, sensors).labels_
     assert assignment_changes(tracker.labels_, glob, both["t_on"].to_numpy()) < 0.02
+    # The gap's windows have nothing open: not listing them changes nothing.
+    every = window_grid(*both["t_on"].agg(["min", "max"]), 20.0, 5.0)
+    monkeypatch.setattr(windows, "window_grid", lambda *a, times=None, **k: window_grid(*a, **k))
+    full = WindowedFlowTracker(window_s=20.0, overlap_s=5.0).fit(both, sensors)
+    assert len(full.windows_) == len(every) >= len(tracker.windows_) + 10
+    assert (full.windows_["free"] == 0).sum() >= 10
+    assert np.array_equal(full.labels_, tracker.labels_)
+    assert np.array_equal(full.satellite_, tracker.satellite_)
+    assert np.array_equal(full.detection_offsets_, tracker.detection_offsets_)
 
     empty = WindowedFlowTracker().fit(detections.iloc[:0], sensors)
     assert empty.labels_.size == 0 and empty.n_tracks_ == 0
     assert len(empty.result_.assignments) == 0
+
+
+def test_a_gap_of_a_year_costs_nothing():
+    """Only the windows near detections are solved: a year without data between two
+    stretches takes a few windows, and the first stretch comes out as if alone."""
+    sensors, detections, _ = make_scene(3, n_vehicles=30)
+    late = detections.copy()
+    late[["t_on", "t_off"]] += 365 * 86400.0
+    both = pd.concat([detections, late], ignore_index=True)
+    both["det_id"] = [f"d{i}" for i in range(len(both))]
+    tracker = WindowedFlowTracker().fit(both, sensors)
+    assert len(tracker.windows_) <= 8
+    alone = WindowedFlowTracker().fit(detections, sensors)
+    n, t = len(detections), detections["t_on"].to_numpy()
+    assert assignment_changes(tracker.labels_[:n], alone.labels_, t) == 0
+    assert (tracker.labels_[n:] >= 0).mean() > 0.9
+
+
+def test_light_traffic_with_windows_of_false_detections_only():
+    """30 veh/h/lane: some windows hold nothing but false detections (no chain at all)."""
+    sim = simulate(
+        scenario="free",
+        duration_s=300.0,
+        road={"length_m": 500.0},
+        traffic={"demand_veh_h_lane": 30.0},
+        seed=1,
+    )
+    tracker = WindowedFlowTracker().fit(sim.detections, sim.sensors)
+    scores = metrics.evaluate(tracker.result_, sim.truth, detections=sim.detections)
+    assert scores.idf1 > 0.95
 
 
 def test_deterministic(scene):
@@ -335,6 +373,7 @@ def test_cli_solve_flow_is_the_windowed_tracker(case_files, tmp_path, capsys):
     "extra, message",
     [
         (["--window", "soon"], "cannot read 'soon'"),
+        (["--window", ""], "cannot read ''"),
         (["--window", "10s", "--overlap", "10s"], "--overlap < --window"),
         (["--method", "km", "--window", "60s"], "--window: only for --method flow"),
         (["--motion", "ca"], "constant-velocity"),

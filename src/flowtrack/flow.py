@@ -266,7 +266,10 @@ def _identities(chain, carried, context):
     fresh = np.flatnonzero(identity < 0)
     identity[fresh] = context.next_id + np.arange(fresh.size)
     labels = context.labels.copy()
-    labels[context.nodes] = np.where(chain >= 0, identity[chain], -1)
+    # Indexed only where a chain is: with every node false, ``identity`` is empty.
+    in_chain = chain >= 0
+    labels[context.nodes] = -1
+    labels[context.nodes[in_chain]] = identity[chain[in_chain]]
     return identity, fresh, labels
 
 

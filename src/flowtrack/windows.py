@@ -44,7 +44,9 @@ Windows
 Window ``k`` spans ``[s_k, s_k + window_s]`` with ``s_k = origin + k (window_s − overlap_s)``
 (:func:`window_grid`); consecutive windows overlap by ``overlap_s``. Defaults: 60 s windows,
 20 s overlap. The grid's first window contains the data's first detection, the last one
-its last detection.
+its last detection. Windows with no detection within a window length of them (a gap in the
+data, a quiet night) have nothing to decide and are left out of the grid (the others keep
+their times, numbered in order without them): a gap of any length costs nothing.
 
 Commit. Window ``k`` commits its decisions up to the middle of its overlap with the next,
 ``c_k = s_k + window_s − overlap_s / 2``; the last window commits everything. What it decides
@@ -127,6 +129,7 @@ import numpy as np
 import pandas as pd
 
 from flowtrack import clocks, costs, satellites
+from flowtrack._arrays import ragged_arange
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features, local_speed
 from flowtrack.flow import Context, Rows, solve_passes, track_changes
@@ -147,6 +150,7 @@ def window_grid(
     window_s: float = WINDOW_S,
     overlap_s: float = OVERLAP_S,
     origin_s: float | None = None,
+    times: np.ndarray | None = None,
 ) -> pd.DataFrame:
     """The windows covering ``[t_start, t_end]`` and their commit times.
 
@@ -160,6 +164,13 @@ def window_grid(
         Overlap of consecutive windows, s (``0 ≤ overlap_s < window_s``).
     origin_s : float, optional
         A window start of the grid, s (its phase); default ``t_start``.
+    times : array of float, optional
+        The detection times, s. When given, only the windows with a detection between one
+        window length before their start and one after their commit time are listed: the
+        others have nothing open to decide (a window's open detections lie after the
+        previous commit time, less a few timing sigmas, and before its look-ahead end,
+        at most one window length after its commit), so a gap of hours or years in the
+        data costs nothing.
 
     Returns
     -------
@@ -177,9 +188,28 @@ def window_grid(
         raise ValueError(f"overlap_s must be in [0, window_s), got {overlap_s}")
     origin = float(t_start if origin_s is None else origin_s)
     stride = window_s - overlap_s
+    if not abs(t_end - origin) / stride + abs(t_start - origin) / stride < 2.0**52:
+        raise ValueError(
+            f"times {t_start:g} to {t_end:g} s (origin {origin:g} s) are too far apart for "
+            f"windows of {stride:g} s stride"
+        )
     first = int(np.floor((t_start - origin) / stride))
     last = max(int(np.ceil((t_end - origin - window_s) / stride)), first)
-    start = origin + stride * np.arange(first, last + 1)
+    if times is None or np.size(times) == 0:
+        k = np.arange(first, last + 1)
+    else:
+        # Window k is listed when a detection t has start_k − window_s ≤ t ≤ commit_k +
+        # window_s. Each detection's k form an interval, in time order ordered alike:
+        # the runs of overlapping or touching intervals are the listed windows.
+        t = np.sort(np.asarray(times, dtype=float))
+        lo = np.ceil((t - origin - 2 * window_s + 0.5 * overlap_s) / stride)
+        hi = np.floor((t - origin + window_s) / stride)
+        lo = np.clip(lo, first, last).astype(np.int64)
+        hi = np.clip(hi, first, last).astype(np.int64)
+        run = np.flatnonzero(np.r_[True, lo[1:] > hi[:-1] + 1])
+        ends = hi[np.r_[run[1:] - 1, t.size - 1]]
+        k = ragged_arange(lo[run], ends - lo[run] + 1)
+    start = origin + stride * k
     end = start + window_s
     commit = end - 0.5 * overlap_s
     commit[-1] = np.inf
@@ -355,7 +385,7 @@ def _problem(features, layout, model, solver, max_skip, window_s, overlap_s, ori
         stride_s=float(window_s) - float(overlap_s),
         max_satellite_s=float(satellite.max(initial=0.0)),
         span=span,
-        grid=window_grid(*span, window_s, overlap_s, origin_s),
+        grid=window_grid(*span, window_s, overlap_s, origin_s, times=t),
     )
 
 
@@ -698,7 +728,8 @@ class WindowedFlowTracker:
     detection_offsets_ : float array (n_detections,)
         The clock offset removed from each detection's times, s.
     windows_ : DataFrame
-        One row per window, from the last sweep: ``window``, ``start``, ``end``, ``commit``
+        One row per window of the grid (those in long gaps of the data left out, see the
+        module's *Windows*), from the last sweep: ``window``, ``start``, ``end``, ``commit``
         (s), ``free`` (detections not committed before it), ``carried`` (heads it
         received), ``neighbours`` (detections read around its nodes), ``edges``,
         ``tracks``, ``process`` (0 this one, 1 the worker whose decisions were taken over
