@@ -233,6 +233,55 @@ def test_iso_times_parquet_timestamps(tmp_path, sensors):
     np.testing.assert_allclose(d["t_off"] - d["t_on"], 0.3, atol=1e-6)  # float seconds near 1.7e9
 
 
+def test_parquet_index_durations_and_booleans(tmp_path, sensors):
+    """A named index is a column, durations are seconds, a boolean is not a number."""
+    path = tmp_path / "detections.parquet"
+    DETECTIONS.set_index("det_id").to_parquet(path)
+    assert io.read_detections(path, sensors)["det_id"].tolist() == ["d1", "d2", "d3"]
+    seconds = pd.to_timedelta(DETECTIONS["t_on"], unit="s")
+    DETECTIONS.assign(t_on=seconds, t_off=seconds + pd.Timedelta("250ms")).to_parquet(path)
+    d = io.read_detections(path, sensors)
+    np.testing.assert_allclose(d["t_on"], [1.0, 2.0, 3.0])
+    np.testing.assert_allclose(d["t_off"], [1.25, 2.25, 3.25])
+    DETECTIONS.assign(side=[True, False, True]).to_parquet(path, index=False)
+    with pytest.raises(io.ContractError) as exc:
+        io.read_detections(path, sensors)
+    expect(exc, "detections.parquet", 1, "side", "not a number")
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_times_beyond_the_range_are_refused(tmp_path, fmt, sensors):
+    """Milliseconds since the epoch are not seconds: a time beyond 1e11 s is named."""
+    ms = edited(DETECTIONS, 2, "t_on", 1.7e12)
+    with pytest.raises(io.ContractError) as exc:
+        io.read_detections(write(tmp_path, "detections", ms.assign(t_off=2e12), fmt), sensors)
+    expect(exc, f"detections.{fmt}", 2, "t_on", "milliseconds?")
+
+
+def test_an_iso_time_among_seconds(tmp_path, sensors):
+    mixed = edited(DETECTIONS, 3, "t_on", "2024-01-01T00:00:00Z")
+    with pytest.raises(io.ContractError) as exc:
+        io.read_detections(write(tmp_path, "detections", mixed, "csv"), sensors)
+    expect(exc, "detections.csv", 3, "t_on", "one format per column")
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_a_line_column_must_agree_with_y(tmp_path, fmt):
+    wrong = SENSORS.assign(line=[0, 1, 1, 1])
+    with pytest.raises(io.ContractError) as exc:
+        io.read_sensors(write(tmp_path, "sensors", wrong, fmt))
+    expect(exc, f"sensors.{fmt}", 2, "line", "puts the sensor on line 0")
+    reversed_ = SENSORS.assign(line=[1, 1, 0, 0])  # counted from the left
+    with pytest.raises(io.ContractError) as exc:
+        io.read_sensors(write(tmp_path, "sensors", reversed_, fmt))
+    expect(exc, f"sensors.{fmt}", 1, "line", "counted from the right")
+    # Without lateral positions to tell the lines apart, the column stands alone.
+    flat = io.read_sensors(
+        write(tmp_path, "sensors", SENSORS.assign(y_m=0.0, line=[0, 1, 0, 1]), fmt)
+    )
+    assert flat["line"].tolist() == [0, 1, 0, 1]
+
+
 def test_bad_iso_time(tmp_path, sensors):
     iso = DETECTIONS.assign(
         t_on=["2024-01-01T00:00:00Z", "2024-01-01T00:00:01Z", "2024-13-01T00:00:02Z"],
@@ -303,6 +352,31 @@ def test_truth_detections_rules(tmp_path):
         io.read_truth_detections(
             write(tmp_path, "t", good, "csv"), np.array(["d1", "d2", "d3", "d4"])
         )
+
+
+def test_truth_vehicles_must_hold_every_vehicle(tmp_path):
+    detections = pd.DataFrame(
+        {"det_id": ["d1", "d2"], "vehicle_id": ["v1", "v2"], "kind": ["vehicle", "vehicle"]}
+    )
+    vehicles = pd.DataFrame(
+        {"vehicle_id": ["v1"], "vtype": ["car"], "length_m": [4.5], "n_det": [1]}
+    )
+    write(tmp_path, "truth_detections", detections, "csv")
+    write(tmp_path, "truth_vehicles", vehicles, "csv")
+    with pytest.raises(io.ContractError) as exc:
+        io.read_truth(tmp_path)
+    expect(exc, "truth_detections.csv", 2, "vehicle_id", "'v2' is not in truth_vehicles.csv")
+
+
+def test_header_names_are_read_without_spaces_and_once(tmp_path, sensors):
+    path = tmp_path / "detections.csv"
+    spaced = DETECTIONS.rename(columns={"t_on": " t_on  ", "side": "side "})
+    spaced.to_csv(path, index=False)
+    assert io.read_detections(path, sensors)["t_on"].tolist() == [1.0, 2.0, 3.0]
+    DETECTIONS.assign(extra=1).rename(columns={"extra": "side"}).to_csv(path, index=False)
+    with pytest.raises(io.ContractError) as exc:
+        io.read_detections(path, sensors)
+    expect(exc, "detections.csv", None, "side", "names this column twice")
 
 
 def _result_tables():

@@ -30,6 +30,10 @@ from flowtrack.layout import assign_lines
 
 TRUTH_KINDS = ("vehicle", "false", "split", "merged", "far_lane")
 
+MAX_ABS_TIME_S = 1e11
+"""Largest time a table may hold, in seconds from its epoch (about 3,000 years): Unix times
+in seconds are near 1.8e9, in milliseconds 1.8e12."""
+
 
 class ContractError(ValueError):
     """A table breaks the data contract.
@@ -68,7 +72,10 @@ def _raw(series: pd.Series, i: int) -> str:
 
 def _floats(df: pd.DataFrame, column: str, file, what: str = "a number") -> np.ndarray:
     s = df[column]
-    if pd.api.types.is_numeric_dtype(s) and not pd.api.types.is_bool_dtype(s):
+    # A CSV's True is text and fails below; a typed (Parquet) boolean column must too.
+    if pd.api.types.is_bool_dtype(s):
+        _fail_first(np.ones(len(s), bool), file, column, lambda i: f"not {what}: {s.iloc[i]}")
+    if pd.api.types.is_numeric_dtype(s):
         values = s.to_numpy(dtype=float, na_value=np.nan)
     else:
         values = pd.to_numeric(s, errors="coerce").to_numpy(dtype=float, na_value=np.nan)
@@ -93,12 +100,30 @@ def _ints(df: pd.DataFrame, column: str, file) -> np.ndarray:
 
 
 def _times(df: pd.DataFrame, column: str, file) -> np.ndarray:
-    """Float seconds; ISO-8601 strings and datetimes become seconds since the Unix epoch (UTC)."""
+    """Float seconds; ISO-8601 strings and datetimes become seconds since the Unix epoch (UTC).
+    Times beyond :data:`MAX_ABS_TIME_S` are refused."""
+    values = _seconds(df, column, file)
+    _fail_first(
+        np.abs(values) > MAX_ABS_TIME_S,
+        file,
+        column,
+        lambda i: (
+            f"time {values[i]:g} s is beyond ±{MAX_ABS_TIME_S:g} s (3,000 years): "
+            "not seconds (milliseconds?)"
+        ),
+    )
+    return values
+
+
+def _seconds(df: pd.DataFrame, column: str, file) -> np.ndarray:
     s = df[column]
     if pd.api.types.is_datetime64_any_dtype(s):  # Parquet timestamps
         stamps = s.dt.tz_localize("UTC") if s.dt.tz is None else s.dt.tz_convert("UTC")
         _fail_first(stamps.isna().to_numpy(), file, column, lambda i: "missing value (NaT)")
         return _epoch_seconds(stamps)
+    if pd.api.types.is_timedelta64_dtype(s):  # Parquet durations: seconds since any epoch
+        _fail_first(s.isna().to_numpy(), file, column, lambda i: "missing value (NaT)")
+        return s.dt.total_seconds().to_numpy(dtype=float)
     if pd.api.types.is_numeric_dtype(s) and not pd.api.types.is_bool_dtype(s):
         return _floats(df, column, file)
     numeric = pd.to_numeric(s, errors="coerce")
@@ -108,6 +133,15 @@ def _times(df: pd.DataFrame, column: str, file) -> np.ndarray:
         _fail_first(bad & _blank(s), file, column, lambda i: "missing value (empty or NaN)")
         _fail_first(bad, file, column, lambda i: f"not an ISO-8601 time: {_raw(s, i)}")
         return _epoch_seconds(stamps)
+    unparsed = np.flatnonzero(numeric.isna().to_numpy() & ~_blank(s))
+    if unparsed.size and stamps.notna().iloc[unparsed[0]]:
+        raise ContractError(
+            file,
+            f"an ISO-8601 time among times in seconds: {_raw(s, unparsed[0])} "
+            "(one format per column)",
+            row=int(unparsed[0]) + 1,
+            column=column,
+        )
     return _floats(df, column, file, what="a time (seconds or ISO-8601)")
 
 
@@ -156,9 +190,12 @@ def _read_frame(path, id_columns: tuple[str, ...]) -> pd.DataFrame:
             ) from exc
         except Exception as exc:  # pyarrow raises many types for a damaged file
             raise ContractError(path, f"not a readable Parquet file ({exc})") from exc
+        # A named index (pandas writes ``set_index("det_id")`` so) is a column of the table.
+        named = any(name is not None for name in df.index.names)
+        df = df.reset_index(drop=not named)
         if df.shape[1] == 0:
             raise ContractError(path, "empty file: no columns")
-        return df.reset_index(drop=True)
+        return df
     if path.stat().st_size == 0 or not path.read_bytes()[:4096].strip():
         raise ContractError(path, "empty file: no header and no rows")
     try:
@@ -177,6 +214,14 @@ def _read_frame(path, id_columns: tuple[str, ...]) -> pd.DataFrame:
         raise ContractError(path, f"malformed CSV ({exc})".replace("\n", " "), row=row) from exc
     except (UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
         raise ContractError(path, f"not a readable CSV file ({exc})") from exc
+    # Names are read without the spaces around them; pandas renames a repeated one "x.1".
+    df.columns = [str(c).strip() for c in df.columns]
+    for name in df.columns:
+        repeated = re.fullmatch(r"(.+)\.\d+", name)
+        twice = df.columns.tolist().count(name) > 1
+        if twice or (repeated and repeated.group(1) in df.columns):
+            column = name if twice else repeated.group(1)
+            raise ContractError(path, "the header names this column twice", column=column)
     empty = df.isna().all(axis=1).to_numpy()
     n_rows = len(df) - int(np.argmin(empty[::-1])) if not empty.all() else 0
     _fail_first(empty[:n_rows], path, None, lambda i: "blank line (every field empty)")
@@ -195,8 +240,9 @@ def read_sensors(path) -> pd.DataFrame:
 
     Returns a frame with ``sensor_id`` (str), ``x_m``, ``y_m`` (metres) and ``line`` (int,
     0 = rightmost lane line; derived from ``y_m`` when the file has no ``line`` column), plus
-    any extra columns. Rejects duplicate ids, fewer than two lane lines, and lines with
-    fewer than two sensors.
+    any extra columns. Rejects duplicate ids, fewer than two lane lines, lines with fewer
+    than two sensors, and a ``line`` column that contradicts ``y_m`` where the positions
+    separate as many lines (with a 0.5 m tolerance, :func:`flowtrack.layout.assign_lines`).
     """
     df = _read_frame(path, ("sensor_id",))
     _require(df, ("sensor_id", "x_m", "y_m"), path)
@@ -214,6 +260,18 @@ def read_sensors(path) -> pd.DataFrame:
                 path,
                 f"lines must be numbered 0..n-1; no sensor on line {missing[0]}",
                 column="line",
+            )
+        # Where the lateral positions tell the lines apart, they must tell the same lines.
+        y, derived = out["y_m"].to_numpy(), assign_lines(out["y_m"].to_numpy())
+        if derived.max(initial=0) == line.max(initial=0) > 0:
+            _fail_first(
+                derived != line,
+                path,
+                "line",
+                lambda i: (
+                    f"line {line[i]}, but y_m {y[i]:g} m puts the sensor on line "
+                    f"{derived[i]} (lines are counted from the right, the smallest y_m)"
+                ),
             )
     else:
         line = assign_lines(out["y_m"].to_numpy())
@@ -434,9 +492,17 @@ def read_truth(folder, det_ids: np.ndarray | None = None) -> Truth:
     With ``det_ids`` (the case's detections), ``truth_detections`` must list exactly those.
     """
     trajectories = find_table(folder, "truth_trajectories", required=False)
+    path = find_table(folder, "truth_detections")
+    detections = read_truth_detections(path, det_ids)
+    vehicles_path = find_table(folder, "truth_vehicles")
+    vehicles = read_truth_vehicles(vehicles_path)
+    ids = detections["vehicle_id"].to_numpy()
+    known = (ids == "") | (pd.Index(vehicles["vehicle_id"]).get_indexer(ids) >= 0)
+    where = Path(vehicles_path).name
+    _fail_first(~known, path, "vehicle_id", lambda i: f"vehicle {ids[i]!r} is not in {where}")
     return Truth(
-        detections=read_truth_detections(find_table(folder, "truth_detections"), det_ids),
-        vehicles=read_truth_vehicles(find_table(folder, "truth_vehicles")),
+        detections=detections,
+        vehicles=vehicles,
         trajectories=read_truth_trajectories(trajectories) if trajectories else None,
     )
 
