@@ -174,7 +174,7 @@ def test_evaluate_truth_not_matching_detections_exits_2(case, capsys):
     one_line_error(err, "truth_detections.csv", "row 5", "column det_id", "'ZZ'")
 
 
-@pytest.mark.parametrize("gate", ["0", "-1", "nan"])
+@pytest.mark.parametrize("gate", ["0", "-1", "nan", "inf"])
 def test_evaluate_bad_gate_exits_2(case, capsys, gate):
     folder, result = case
     code, _, err = run(["evaluate", result, "--truth", folder, f"--gate={gate}"], capsys)
@@ -248,6 +248,10 @@ def test_python_m_flowtrack(case):
     assert json.loads(done.stdout)["idf1"] == pytest.approx(16 / 17)
     help_text = _python_m("--help").stdout
     assert "evaluate" in help_text and "validate" in help_text
+    env = {**os.environ, "PYTHONPATH": str(SRC)}
+    cli_module = [sys.executable, "-m", "flowtrack.cli", "--help"]
+    done = subprocess.run(cli_module, capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0 and done.stdout == help_text
     (folder / "sensors.csv").write_text("sensor_id,x_m,y_m\na,0,0\n")
     bad = _python_m("validate", folder / "detections.csv", "--layout", folder / "sensors.csv")
     assert bad.returncode == 2

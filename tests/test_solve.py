@@ -74,6 +74,29 @@ def test_cli_solve_plot_writes_the_time_space_picture(case_files, tmp_path, caps
     other = tmp_path / "other"
     assert main(["solve", str(detections), "--layout", str(sensors), "-o", str(other)]) == EXIT_OK
     assert not (other / "time_space.png").exists()
+    # Solved again without --plot, the earlier picture goes: it showed the earlier tracks.
+    assert main(["solve", str(detections), "--layout", str(sensors), "-o", str(out)]) == EXIT_OK
+    assert {p.name for p in out.iterdir()} == names - {"time_space.png"}
+
+
+@pytest.mark.parametrize("command", ["solve", "simulate"])
+def test_cli_refuses_an_output_it_cannot_write_before_the_work(
+    case_files, tmp_path, capsys, monkeypatch, command
+):
+    _, sensors, detections = case_files
+    taken = tmp_path / "taken"
+    taken.write_text("not a folder")
+    monkeypatch.setattr(solve, "tracker", lambda *a, **k: pytest.fail("solved anyway"))
+    monkeypatch.setattr("flowtrack.simulate.simulate", lambda *a, **k: pytest.fail("simulated"))
+    args = {
+        "solve": ["solve", str(detections), "--layout", str(sensors)],
+        "simulate": ["simulate", "--duration", "10s"],
+    }[command]
+    for out, words in ((taken, "is not a directory"), (taken / "sub", "cannot write there")):
+        assert main([*args, "-o", str(out)]) == EXIT_BAD_INPUT
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and str(out) in err and words in err
+    assert taken.read_text() == "not a folder"
 
 
 def test_cli_solve_of_no_detections_writes_empty_tables(case_files, tmp_path):

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
+import tempfile
 import traceback
 from pathlib import Path
 
@@ -25,6 +27,21 @@ EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
 
 class BadInput(Exception):
     """An option or argument the user must fix (exit code 2)."""
+
+
+def _writable_dir(path, option: str = "-o") -> Path:
+    """``path`` as a directory results can be written into, made if missing: checked before
+    the work, so that a path that cannot take them fails at once, not after a long solve."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise BadInput(f"{option} {path}: exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise BadInput(f"{option} {path}: cannot write there ({exc.strerror or exc})") from exc
+    return path
 
 
 # --------------------------------------------------------------------------- commands
@@ -43,14 +60,23 @@ def _cmd_validate(args) -> int:
 def _cmd_evaluate(args) -> int:
     from flowtrack import io, metrics
 
-    if not args.gate > 0:
+    if not (math.isfinite(args.gate) and args.gate > 0):
         raise BadInput(f"--gate must be a positive distance in metres, got {args.gate}")
     layout = args.layout or io.find_table(args.truth, "sensors", required=False)
     sensors = io.read_sensors(layout) if layout else None
     found = io.find_table(args.truth, "detections", required=False)
     detections = io.read_detections(found, sensors) if found else None
     truth = io.read_truth(args.truth, None if found is None else detections["det_id"].to_numpy())
-    result = io.read_result(args.result_dir, truth.detections["det_id"].to_numpy())
+    try:
+        result = io.read_result(args.result_dir, truth.detections["det_id"].to_numpy())
+    except ContractError as exc:
+        if found is not None:
+            raise
+        # Without a detections table the truth's rows are the detections: it may be the short one.
+        raise BadInput(
+            f"{exc} (the detections are the rows of the truth's truth_detections, "
+            f"{args.truth} holding no detections table)"
+        ) from exc
     scores = metrics.evaluate(
         result, truth, gate_m=args.gate, sensors=sensors, detections=detections
     )
@@ -97,6 +123,7 @@ def _cmd_simulate(args) -> int:
         config = simulate.build_config(simulate._deep_merge(settings, given))
     except (ValueError, simulate.ConfigError) as exc:
         raise BadInput(str(exc)) from exc
+    _writable_dir(args.output)
     sim = simulate.simulate(config)
     paths = sim.write(args.output)
     if args.plot:
@@ -149,8 +176,9 @@ def _solve_options(args) -> dict:
             raise BadInput(f"--solver {args.solver}: --method lp takes {' or '.join(LP_SOLVERS)}")
         return {"solver": args.solver or "highs"}
     try:
-        window = units.duration_s(args.window or f"{WINDOW_S}s")
-        overlap = units.duration_s(args.overlap or f"{OVERLAP_S}s")
+        # Only an option not given takes the default: an empty one is an error.
+        window = units.duration_s(f"{WINDOW_S}s" if args.window is None else args.window)
+        overlap = units.duration_s(f"{OVERLAP_S}s" if args.overlap is None else args.overlap)
     except ValueError as exc:
         raise BadInput(str(exc)) from exc
     if args.clock_memory is not None and args.clock_memory < 0:
@@ -197,6 +225,7 @@ def _cmd_solve(args) -> int:
     sensors = io.read_sensors(args.layout)
     detections = io.read_detections(args.detections, sensors)
     options = _solve_options(args)
+    out = _writable_dir(args.output)
     bar = _WindowBar() if args.method == "flow" else None
     if bar is not None:
         options["progress"] = bar
@@ -211,12 +240,16 @@ def _cmd_solve(args) -> int:
     finally:
         if bar is not None:
             bar.close()
-    written = io.write_result(args.output, estimator.result_)
+    written = io.write_result(out, estimator.result_)
+    picture = out / "time_space.png"
     if args.plot:
         from flowtrack import plot
 
         figure = plot.result_time_space(estimator.result_, detections, sensors)
-        written.append(plot.save_figure(Path(args.output) / "time_space.png", figure))
+        written.append(plot.save_figure(picture, figure))
+    else:
+        # An earlier run's picture would show tracks that these tables no longer hold.
+        picture.unlink(missing_ok=True)
     summary = tracks.summarise(estimator.result_)
     summary["detections"] = len(detections)
     summary["seconds"] = estimator.timings_["total"]
@@ -227,8 +260,9 @@ def _cmd_solve(args) -> int:
         speed = summary["mean_speed_mps"]
         lanes = ", ".join(f"lane {k}: {n}" for k, n in summary["vehicles_per_lane"].items())
         print(
-            f"{summary['vehicles']} vehicles ({summary['tracks']} tracks) from "
-            f"{len(detections)} detections, {summary['false_detections']} judged false"
+            f"{summary['vehicles']} vehicles (tracks of 3 or more detections; "
+            f"{summary['tracks']} tracks in all) from {len(detections)} detections, "
+            f"{summary['false_detections']} judged false"
         )
         print(f"mean speed {'-' if speed is None else f'{speed:.1f} m/s'}; {lanes or 'no lanes'}")
         print(f"solved by {args.method} in {summary['seconds']:.2f} s; wrote {args.output}")
@@ -239,6 +273,8 @@ def _cmd_compare(args) -> int:
     from flowtrack import compare, units
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if args.output is not None:
+        _writable_dir(args.output)
     try:
         window = units.duration_s(args.window)
         if not window > 0:
@@ -430,7 +466,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--plot",
         action="store_true",
         help="also write OUTDIR/time_space.png: the tracks per lane (time s, position m, "
-        "colour = speed m/s) over the detections as dots (needs matplotlib)",
+        "colour = speed m/s) over the detections as dots (needs matplotlib); without it, "
+        "an earlier run's OUTDIR/time_space.png is removed",
     )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(run=_cmd_solve)
@@ -487,3 +524,7 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
