@@ -238,6 +238,8 @@ def test_parquet_index_durations_and_booleans(tmp_path, sensors):
     path = tmp_path / "detections.parquet"
     DETECTIONS.set_index("det_id").to_parquet(path)
     assert io.read_detections(path, sensors)["det_id"].tolist() == ["d1", "d2", "d3"]
+    DETECTIONS.set_index("det_id", drop=False).to_parquet(path)  # the index is a copy
+    assert io.read_detections(path, sensors)["det_id"].tolist() == ["d1", "d2", "d3"]
     seconds = pd.to_timedelta(DETECTIONS["t_on"], unit="s")
     DETECTIONS.assign(t_on=seconds, t_off=seconds + pd.Timedelta("250ms")).to_parquet(path)
     d = io.read_detections(path, sensors)
@@ -377,6 +379,10 @@ def test_header_names_are_read_without_spaces_and_once(tmp_path, sensors):
     with pytest.raises(io.ContractError) as exc:
         io.read_detections(path, sensors)
     expect(exc, "detections.csv", None, "side", "names this column twice")
+    # Names that pandas would give a repeated column are ordinary names when written so.
+    DETECTIONS.assign(**{"note": "a", "note.1": "b", "side.1": 2}).to_csv(path, index=False)
+    d = io.read_detections(path, sensors)
+    assert d["note.1"].tolist() == ["b"] * 3 and d["side"].tolist() == [1, 1, -1]
 
 
 def _result_tables():

@@ -529,3 +529,16 @@ def test_identity_events_of_a_perfect_result_are_none():
     )  # fmt: skip
     events = metrics.identity_events(perfect, truth, detections, sensors)
     assert events.empty and "event" in events.columns
+
+
+def test_identity_events_with_no_vehicle_or_no_track():
+    """Only false detections in the truth (a quiet road), or no track in the result."""
+    _, _, detections, sensors = make_event_case()
+    false_only = make_truth({}, false=detections["det_id"].tolist())
+    events = metrics.identity_events(
+        make_result(false_only, {"X": ["a1", "a2"]}), false_only, detections, sensors
+    )
+    assert set(events["event"]) == {"false"} and set(events["vehicle_id"]) == {""}
+    _, truth, _, _ = make_event_case()
+    events = metrics.identity_events(make_result(truth, {}), truth, detections, sensors)
+    assert events.empty and "vehicle_id" in events.columns

@@ -74,9 +74,13 @@ def test_cli_solve_plot_writes_the_time_space_picture(case_files, tmp_path, caps
     other = tmp_path / "other"
     assert main(["solve", str(detections), "--layout", str(sensors), "-o", str(other)]) == EXIT_OK
     assert not (other / "time_space.png").exists()
-    # Solved again without --plot, the earlier picture goes: it showed the earlier tracks.
+    # Solved again without --plot, another run's picture (it may be the truth's of
+    # `simulate --plot`) is left as it is, with a note that it does not show this result.
+    capsys.readouterr()
+    before = picture.read_bytes()
     assert main(["solve", str(detections), "--layout", str(sensors), "-o", str(out)]) == EXIT_OK
-    assert {p.name for p in out.iterdir()} == names - {"time_space.png"}
+    assert picture.read_bytes() == before
+    assert "time_space.png was not redrawn" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("command", ["solve", "simulate"])

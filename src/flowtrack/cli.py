@@ -247,9 +247,12 @@ def _cmd_solve(args) -> int:
 
         figure = plot.result_time_space(estimator.result_, detections, sensors)
         written.append(plot.save_figure(picture, figure))
-    else:
-        # An earlier run's picture would show tracks that these tables no longer hold.
-        picture.unlink(missing_ok=True)
+    elif picture.exists():
+        # Another run's picture (an earlier solve's, or the truth's of `simulate --plot`).
+        print(
+            f"note: {picture} was not redrawn (no --plot): it does not show this result",
+            file=sys.stderr,
+        )
     summary = tracks.summarise(estimator.result_)
     summary["detections"] = len(detections)
     summary["seconds"] = estimator.timings_["total"]
@@ -467,7 +470,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also write OUTDIR/time_space.png: the tracks per lane (time s, position m, "
         "colour = speed m/s) over the detections as dots (needs matplotlib); without it, "
-        "an earlier run's OUTDIR/time_space.png is removed",
+        "an OUTDIR/time_space.png of another run is left, with a note on stderr",
     )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(run=_cmd_solve)

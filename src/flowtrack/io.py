@@ -190,9 +190,10 @@ def _read_frame(path, id_columns: tuple[str, ...]) -> pd.DataFrame:
             ) from exc
         except Exception as exc:  # pyarrow raises many types for a damaged file
             raise ContractError(path, f"not a readable Parquet file ({exc})") from exc
-        # A named index (pandas writes ``set_index("det_id")`` so) is a column of the table.
-        named = any(name is not None for name in df.index.names)
-        df = df.reset_index(drop=not named)
+        # A named index (pandas writes ``set_index("det_id")`` so) is a column of the table,
+        # unless the table holds that column as well (``drop=False``).
+        named = [name for name in df.index.names if name is not None]
+        df = df.reset_index(drop=not named or any(name in df.columns for name in named))
         if df.shape[1] == 0:
             raise ContractError(path, "empty file: no columns")
         return df
@@ -214,14 +215,14 @@ def _read_frame(path, id_columns: tuple[str, ...]) -> pd.DataFrame:
         raise ContractError(path, f"malformed CSV ({exc})".replace("\n", " "), row=row) from exc
     except (UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
         raise ContractError(path, f"not a readable CSV file ({exc})") from exc
-    # Names are read without the spaces around them; pandas renames a repeated one "x.1".
-    df.columns = [str(c).strip() for c in df.columns]
-    for name in df.columns:
-        repeated = re.fullmatch(r"(.+)\.\d+", name)
-        twice = df.columns.tolist().count(name) > 1
-        if twice or (repeated and repeated.group(1) in df.columns):
-            column = name if twice else repeated.group(1)
-            raise ContractError(path, "the header names this column twice", column=column)
+    # The names as written (pandas renames a repeated one "x.1", which may also be a
+    # column of its own), without the spaces around them.
+    names = pd.read_csv(path, header=None, nrows=1, dtype=str, keep_default_na=False)
+    names = [str(c).strip() for c in names.iloc[0]]
+    twice = [name for name in names if names.count(name) > 1]
+    if twice:
+        raise ContractError(path, "the header names this column twice", column=twice[0])
+    df.columns = names
     empty = df.isna().all(axis=1).to_numpy()
     n_rows = len(df) - int(np.argmin(empty[::-1])) if not empty.all() else 0
     _fail_first(empty[:n_rows], path, None, lambda i: "blank line (every field empty)")
