@@ -370,19 +370,12 @@ def test_truth_vehicles_must_hold_every_vehicle(tmp_path):
     expect(exc, "truth_detections.csv", 2, "vehicle_id", "'v2' is not in truth_vehicles.csv")
 
 
-def test_header_names_are_read_without_spaces_and_once(tmp_path, sensors):
+def test_a_header_name_with_spaces_is_shown_so(tmp_path, sensors):
     path = tmp_path / "detections.csv"
-    spaced = DETECTIONS.rename(columns={"t_on": " t_on  ", "side": "side "})
-    spaced.to_csv(path, index=False)
-    assert io.read_detections(path, sensors)["t_on"].tolist() == [1.0, 2.0, 3.0]
-    DETECTIONS.assign(extra=1).rename(columns={"extra": "side"}).to_csv(path, index=False)
+    DETECTIONS.rename(columns={"t_on": "t_on "}).to_csv(path, index=False)
     with pytest.raises(io.ContractError) as exc:
         io.read_detections(path, sensors)
-    expect(exc, "detections.csv", None, "side", "names this column twice")
-    # Names that pandas would give a repeated column are ordinary names when written so.
-    DETECTIONS.assign(**{"note": "a", "note.1": "b", "side.1": 2}).to_csv(path, index=False)
-    d = io.read_detections(path, sensors)
-    assert d["note.1"].tolist() == ["b"] * 3 and d["side"].tolist() == [1, 1, -1]
+    expect(exc, "detections.csv", None, "t_on", "the header has 't_on ', with white space")
 
 
 def _result_tables():

@@ -215,14 +215,6 @@ def _read_frame(path, id_columns: tuple[str, ...]) -> pd.DataFrame:
         raise ContractError(path, f"malformed CSV ({exc})".replace("\n", " "), row=row) from exc
     except (UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
         raise ContractError(path, f"not a readable CSV file ({exc})") from exc
-    # The names as written (pandas renames a repeated one "x.1", which may also be a
-    # column of its own), without the spaces around them.
-    names = pd.read_csv(path, header=None, nrows=1, dtype=str, keep_default_na=False)
-    names = [str(c).strip() for c in names.iloc[0]]
-    twice = [name for name in names if names.count(name) > 1]
-    if twice:
-        raise ContractError(path, "the header names this column twice", column=twice[0])
-    df.columns = names
     empty = df.isna().all(axis=1).to_numpy()
     n_rows = len(df) - int(np.argmin(empty[::-1])) if not empty.all() else 0
     _fail_first(empty[:n_rows], path, None, lambda i: "blank line (every field empty)")
@@ -232,8 +224,14 @@ def _read_frame(path, id_columns: tuple[str, ...]) -> pd.DataFrame:
 def _require(df: pd.DataFrame, columns: tuple[str, ...], file) -> None:
     for column in columns:
         if column not in df.columns:
-            found = ", ".join(map(str, df.columns)) or "none"
-            raise ContractError(file, f"missing column (found: {found})", column=column)
+            spaced = [c for c in df.columns if str(c).strip() == column]
+            if spaced:
+                message = (
+                    f"missing column: the header has {spaced[0]!r}, with white space around it"
+                )
+            else:
+                message = f"missing column (found: {', '.join(map(str, df.columns)) or 'none'})"
+            raise ContractError(file, message, column=column)
 
 
 def read_sensors(path) -> pd.DataFrame:
