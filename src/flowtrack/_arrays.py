@@ -1,4 +1,4 @@
-"""Small NumPy helpers shared by the graph builders."""
+"""Small NumPy helpers shared by several modules."""
 
 from __future__ import annotations
 
@@ -32,3 +32,11 @@ def searchsorted_many(sorted_keys: np.ndarray, low: np.ndarray, high: np.ndarray
     order = np.argsort(low, kind="stable")
     first = searchsorted_unordered(sorted_keys, low, "left", order)
     return first, searchsorted_unordered(sorted_keys, high, "right", order)
+
+
+def names_at(names: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``names[index]`` as objects, ``""`` where ``index`` is negative; ``names`` may be
+    empty (no track, no truth vehicle), which a masked ``np.where`` cannot index."""
+    out = np.full(np.shape(index), "", dtype=object)
+    out[index >= 0] = names[index[index >= 0]]
+    return out

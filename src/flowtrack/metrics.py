@@ -89,6 +89,7 @@ import pandas as pd
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components, min_weight_full_bipartite_matching
 
+from flowtrack._arrays import names_at
 from flowtrack.io import Result, Truth
 
 MIN_DETECTIONS = 3
@@ -553,8 +554,8 @@ def identity_events(
             "x_m": layout.x_m[sensor].astype(float),
             "lane": lane,
             "event": kind,
-            "track_id": _names(det.track_ids, det.track[rows]),
-            "vehicle_id": _names(det.vehicle_ids, vehicle),
+            "track_id": names_at(det.track_ids, det.track[rows]),
+            "vehicle_id": names_at(det.vehicle_ids, vehicle),
         }
     )
     rank = events["event"].map({e: i for i, e in enumerate(EVENTS)})
@@ -563,14 +564,6 @@ def identity_events(
 
 
 # --------------------------------------------------------------------------- interpolation
-
-
-def _names(names: np.ndarray, index: np.ndarray) -> np.ndarray:
-    """``names[index]``, "" where ``index`` is negative; ``names`` may be empty (a case with
-    no truth vehicle, a result with no track)."""
-    out = np.full(np.shape(index), "", dtype=object)
-    out[index >= 0] = names[index[index >= 0]]
-    return out
 
 
 def _sorted_by_group(group: np.ndarray, t: np.ndarray) -> np.ndarray:

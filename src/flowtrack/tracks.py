@@ -12,6 +12,7 @@ import numpy as np
 import pandas as pd
 
 from flowtrack import kalman
+from flowtrack._arrays import names_at
 from flowtrack.io import Result
 
 DETECTION_LEAD_M = 0.5
@@ -248,7 +249,7 @@ def build_result(
     names = np.array(
         [f"T{i + 1:06d}" for i in range(int(number.max()) + 1 if number.size else 0)], dtype=object
     )
-    track_id = np.where(number >= 0, names[np.maximum(number, 0)] if names.size else "", "")
+    track_id = names_at(names, number)
     assignments = pd.DataFrame({"det_id": detections["det_id"].to_numpy(), "track_id": track_id})
 
     rows = np.flatnonzero(number >= 0)
