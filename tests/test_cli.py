@@ -256,3 +256,20 @@ def test_python_m_flowtrack(case):
     bad = _python_m("validate", folder / "detections.csv", "--layout", folder / "sensors.csv")
     assert bad.returncode == 2
     assert bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
+
+
+def test_reader_leaving_stdout_is_quiet(case):
+    """``flowtrack validate ... | head -0``: no traceback, no "internal error", exit 1."""
+    folder, _ = case
+    env = {**os.environ, "PYTHONPATH": str(SRC)}
+    args = ["validate", folder / "detections.csv", "--layout", folder / "sensors.csv"]
+    child = subprocess.Popen(
+        [sys.executable, "-m", "flowtrack", *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=env,
+    )
+    child.stdout.close()  # before the child has imported anything: its first write fails
+    err = child.stderr.read().decode()
+    assert child.wait(timeout=120) == 1
+    assert err == ""

@@ -511,12 +511,20 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return args.run(args)
+        code = args.run(args)
+        sys.stdout.flush()  # inside the try: a reader that left shows up here
+        return code
     except (ContractError, BadInput) as exc:
         print(f"flowtrack {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print(f"flowtrack {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERNAL
+    except BrokenPipeError:
+        # The reader of stdout left (``flowtrack solve ... | head``); the result files are
+        # written before anything is printed. Python's flush at exit would fail again and
+        # print a traceback: point stdout at devnull (the recipe of Python's `signal` docs).
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_INTERNAL
     except Exception as exc:
         if os.environ.get("FLOWTRACK_DEBUG"):
