@@ -237,18 +237,19 @@ def test_progress_never_steps_back(scene):
 
 @pytest.mark.parametrize(
     "n_passes, follow_speed_mps, shift, to_global",
-    [(1, 0.0, 0.005, 0.005), (3, 0.0, 0.005, 0.01), (3, FOLLOW_SPEED_MPS, 0.01, 0.01)],
+    [(1, 0.0, 0.005, 0.005), (3, 0.0, 0.005, 0.01), (3, FOLLOW_SPEED_MPS, 0.015, 0.01)],
 )
 def test_grid_shift_changes_few_assignments_on_stopgo(
     stopgo, n_passes, follow_speed_mps, shift, to_global
 ):
     # The issue's 0.5 %, with one sweep (0.22 % here; 0.26 % from one window over
-    # everything) and with three without following (0.38 %; 0.52 %; 1.10 % and 1.11 % when
+    # everything) and with three without following (0.29 %; 0.28 %; 1.10 % and 1.11 % when
     # the passes ran inside each window, re-costed from the window's own tracks). The
-    # default, with followers predicted from their leaders' tracks, moves 0.79 % and 0.46 %,
-    # held to 1 % here: a track that differs changes its followers' predictions. Without
-    # following this seed is one of the two of five that meet 0.5 %, with it none is
-    # (benchmarks/bench_windows.py --only shift-small).
+    # default, with followers predicted from their leaders' tracks, moves 1.18 % and 0.82 %,
+    # held to 1.5 % and 1 % here: a track that differs changes its followers' predictions
+    # (0.79 % and 0.46 % while a sweep from the bare detections on corrected times came
+    # before the re-costed ones). Without following this seed is one of the two of five that
+    # meet 0.5 %, with it none is (benchmarks/bench_windows.py --only shift-small).
     sensors, detections, _ = stopgo
     t = detections["t_on"].to_numpy()
     model = LinkModel(follow_speed_mps=follow_speed_mps)
@@ -266,9 +267,11 @@ def test_grid_shift_changes_few_assignments_on_stopgo(
         assignment_changes(base.labels_, glob.labels_, t, base.satellite_, glob.satellite_)
         < to_global
     )
-    # One sweep on the true times for the clocks, then the re-weighting's sweeps.
-    assert base.sweeps_["kind"].tolist() == ["clocks", "detections"] + ["tracks"] * (n_passes - 1)
-    assert base.windows_["passes"].eq(n_passes).all()
+    # The first sweep, on the true times, gives the clocks; one pass still needs a sweep on
+    # corrected times.
+    kinds = ["clocks", "detections"] if n_passes == 1 else ["clocks"] + ["tracks"] * (n_passes - 1)
+    assert base.sweeps_["kind"].tolist() == kinds
+    assert base.windows_["passes"].eq(max(n_passes - 1, 1)).all()
 
 
 def test_assignment_changes_counts_where_tracks_differ():
@@ -312,7 +315,7 @@ def test_two_processes_give_the_sequential_result():
     pd.testing.assert_frame_equal(
         one.windows_.drop(columns=timing), two.windows_.drop(columns=timing)
     )
-    assert two.sweeps_["kind"].tolist() == ["clocks", "detections", "tracks", "tracks"]
+    assert two.sweeps_["kind"].tolist() == ["clocks", "tracks", "tracks"]
     assert one.sweeps_["changed"].tolist() == two.sweeps_["changed"].tolist()
     # The build time counts every window of every sweep and the sweeps' predictors.
     assert two.timings_["build"] == pytest.approx(

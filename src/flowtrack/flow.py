@@ -14,8 +14,10 @@ pass, two tracks exchange their tails where their own re-predicted links prefer 
 tracks themselves. The final flow is then no longer the last graph's optimum;
 ``objective_`` is its cost on that graph.
 
-Clocks: before the passes, one pass on the raw times gives tracks from which each sensor's
-clock offset is estimated (:mod:`flowtrack.clocks`); the passes run on corrected times.
+Clocks: the first pass runs on the raw times, and its tracks give each sensor's clock
+offset (:mod:`flowtrack.clocks`); the further passes run on corrected times, the second
+costed from the first's tracks (with one pass, a pass on corrected times from the bare
+detections follows the clock pass).
 :func:`solve_passes` is that loop on its own, for a caller that solves windows
 (:mod:`flowtrack.windows`, which solves each window once per sweep, costed from a predictor
 made from the previous sweep's tracks).
@@ -336,10 +338,11 @@ class FlowTracker:
         Solves at most, the first from bare detections, the others re-costed from the
         previous pass's tracks. Default 3; 1 turns re-weighting off.
     calibrate_clocks : bool
-        Before the passes, track once without re-weighting, estimate every sensor's clock
-        offset from those tracks' chains (no satellites are attached in that pass;
-        :mod:`flowtrack.clocks`) and remove it from the detection times of the passes and of
-        the result. Default True.
+        Run the first pass on the raw times, estimate every sensor's clock offset from its
+        tracks' chains (no satellites are attached in that pass; :mod:`flowtrack.clocks`)
+        and remove it from the detection times of the other passes and of the result; the
+        second pass is costed from the first's tracks. With ``n_passes = 1``, one pass on
+        the corrected times from the bare detections follows. Default True.
     clock_memory : int or None
         Vehicles at a sensor over which a clock offset that moves (NTP resets) is followed
         (:func:`flowtrack.clocks.estimate_offsets` ``memory``); None: one offset per
@@ -382,10 +385,11 @@ class FlowTracker:
         whose stronger member it is (:mod:`flowtrack.satellites`); they are not part of the
         track's chain.
     passes_ : DataFrame
-        One row per pass after the clock pass: ``objective`` (nats), ``n_tracks``,
-        ``changed`` (detections whose track changed against the previous pass), ``build_s``
-        (the last pass's includes the tail exchanges), ``solve_s``, ``exchanges`` (tail
-        exchanges made after the pass: only the last pass's can be nonzero).
+        One row per pass on corrected times (after the clock pass): ``objective`` (nats),
+        ``n_tracks``, ``changed`` (detections whose track changed against the previous
+        pass), ``build_s`` (the last pass's includes the tail exchanges), ``solve_s``,
+        ``exchanges`` (tail exchanges made after the pass: only the last pass's can be
+        nonzero).
     """
 
     def __init__(
@@ -439,12 +443,18 @@ class FlowTracker:
             )
         self.clock_offsets_ = clocks.sensor_offsets(raw, self.detection_offsets_, layout.n_sensors)
         self.features_ = clocks.corrected_features(raw, self.detection_offsets_)
+        n_passes, predictor = max(int(self.n_passes), 1), None
+        if self.calibrate_clocks and n_passes > 1:
+            # The clock pass is the re-weighting's first: the next is costed from its tracks.
+            predictor = TrackPredictor(self.features_, layout, model, first.chain)
+            n_passes -= 1
         found = solve_passes(
             self.features_,
             layout,
             model,
-            n_passes=self.n_passes,
+            n_passes=n_passes,
             exchanges=bool(self.exchanges),
+            predictor=predictor,
             **settings,
         )
         stages.append(found.passes)

@@ -27,9 +27,16 @@ either.
 
 Clocks. A sensor's clock offset belongs to the sensor, not to a window: it changes only at
 the sensor's NTP polls, minutes apart; estimated per window from a minute of tracks it is
-noisy, and it moves with the grid. So a first sweep runs on the true times, from whose
+noisy, and it moves with the grid. So the first sweep runs on the true times, from whose
 tracks every sensor's offset is estimated over all the data, followed in time where it moves
-(:func:`flowtrack.clocks.estimate_offsets`); the sweeps above run on corrected times.
+(:func:`flowtrack.clocks.estimate_offsets`); the other sweeps run on corrected times, the
+second costed from the first's tracks. The first sweep is thus both the clock sweep and
+the re-weighting's first. Until this release a sweep on corrected times from the bare
+detections came between them; it changed 1.2 % of the hour's detections, and leaving it
+out takes a fifth off the hour's time (88.6 s against 73.7 s for the fit, back to back,
+the same IDF1 0.995) with mean IDF1 within the seeds' spread: ``stopgo`` 0.845 against
+0.845 on seeds 1–3 and 0.891 against 0.893 on seeds 4–7, ``free`` and ``dense`` within
+5e-4, NGSIM's cases within 0.003 (``benchmarks/bench_accuracy.py``, ``bench_ngsim.py``).
 Measured when this was introduced: the grid shift on the 10 min ``stopgo`` case went from
 2.7 % to 0.8 % of the assignments, in about the same time (the windowed fit, 25.8 s and
 25.7 s; ``benchmarks/bench_windows.py``); IDF1 on ``stopgo`` from 0.798 to 0.804, on
@@ -684,7 +691,7 @@ class WindowedFlowTracker:
     max_skip : int
         Most sensors of a lane's sequence a link may skip (missed detections). Default 3.
     n_passes : int
-        Sweeps over the windows on corrected times (the iterative re-weighting of
+        Sweeps over the windows (the iterative re-weighting of
         :class:`flowtrack.flow.FlowTracker`): the first costed from the bare detections,
         each further one from the previous sweep's tracks. Default 3; 1 turns
         re-weighting off.
@@ -692,10 +699,12 @@ class WindowedFlowTracker:
         In the last sweep, after each window's solve, the tail exchanges of
         :class:`flowtrack.flow.FlowTracker` (only when ``n_passes > 1``). Default True.
     calibrate_clocks : bool
-        Before the windows, sweep them once without re-weighting, estimate every sensor's
-        clock offset from all those tracks' chains (no satellites are attached in that
-        sweep; :mod:`flowtrack.clocks`) and remove it from the detection times of the
-        windows and of the result. Default True.
+        Run the first sweep on the true times, estimate every sensor's clock offset from
+        all its tracks' chains (no satellites are attached in that sweep;
+        :mod:`flowtrack.clocks`) and remove it from the detection times of the other sweeps
+        and of the result; the second sweep is costed from the first's tracks. With
+        ``n_passes = 1``, one sweep on the corrected times from the bare detections follows.
+        Default True.
     clock_memory : int or None
         Vehicles at a sensor over which a clock offset that moves (NTP resets) is followed
         (:func:`flowtrack.clocks.estimate_offsets` ``memory``); None: one offset per
@@ -737,10 +746,11 @@ class WindowedFlowTracker:
         ``solve_s`` (wall time, s) over the sweeps on corrected times.
     sweeps_ : DataFrame
         One row per sweep: ``sweep``, ``kind`` (``clocks``: on the true times, costed from
-        the detections; ``detections``; ``tracks``: costed from the previous sweep's
-        tracks), ``changed`` (detections whose chain track differs from the previous sweep's,
-        satellites counted as in no track, so the last sweep's satellites and tail exchanges
-        count too; all of them for the first), ``predictor_s`` (building the track predictor
+        the detections; ``detections``: on corrected times, likewise; ``tracks``: costed
+        from the previous sweep's tracks), ``changed`` (detections whose chain track differs
+        from the previous sweep's, satellites counted as in no track, so the last sweep's
+        satellites and tail exchanges count too; all of them for the first),
+        ``predictor_s`` (building the track predictor
         the sweep is costed from, s; 0 for the others), ``build_s`` and ``solve_s`` (summed
         over windows, s) and ``wall_s`` (the sweep's windows, s).
     result_ : Result
@@ -808,7 +818,10 @@ class WindowedFlowTracker:
         self.detection_offsets_ = np.zeros(len(raw))
         chain = None
         calibrate = bool(self.calibrate_clocks and len(raw))
-        n_sweeps = max(int(self.n_passes), 1) + calibrate
+        n_passes = max(int(self.n_passes), 1)
+        # The clock sweep is the re-weighting's first; one pass still needs a sweep on the
+        # corrected times.
+        n_sweeps = max(n_passes, 1 + calibrate)
         sweeps, summary = [], []
         if calibrate:
             # Only the chains feed the estimate: satellites would be attached for nothing.
@@ -821,7 +834,17 @@ class WindowedFlowTracker:
         self.clock_offsets_ = clocks.sensor_offsets(raw, self.detection_offsets_, layout.n_sensors)
         self.features_ = clocks.corrected_features(raw, self.detection_offsets_)
         base = _problem(self.features_, layout, *settings, *grid, bool(self.exchanges))
+
+        def predictor_from(chain, previous):
+            start = time.perf_counter()
+            made = TrackPredictor(
+                self.features_, layout, model, chain, speed_mps=base.speed, previous=previous
+            )
+            return made, time.perf_counter() - start
+
         predictor, predictor_s = None, 0.0
+        if calibrate and n_passes > 1:
+            predictor, predictor_s = predictor_from(chain, None)
         while len(sweeps) < n_sweeps:
             last = len(sweeps) == n_sweeps - 1
             p = replace(base, predictor=predictor, finish=last)
@@ -829,11 +852,7 @@ class WindowedFlowTracker:
             state = self._sweep(p, kind, sweeps, summary, n_sweeps, chain, predictor_s)
             chain = state.chain_labels()
             if not last:
-                start = time.perf_counter()
-                predictor = TrackPredictor(
-                    self.features_, layout, model, chain, speed_mps=base.speed, previous=predictor
-                )
-                predictor_s = time.perf_counter() - start
+                predictor, predictor_s = predictor_from(chain, predictor)
         decided = time.perf_counter()
         self.labels_, self.satellite_ = state.labels, state.satellite
         self.n_tracks_ = int(np.unique(state.labels[state.labels >= 0]).size)
