@@ -15,9 +15,9 @@ every window with the tail exchanges and the satellites; the others keep only th
 A first version ran the passes inside each window instead, each re-costed from that
 window's own previous pass. There, a window's end cut the tracks every pass read, and the
 passes moved the result with the grid: 0.83 % of the assignments on the 10 min ``stopgo``
-case against 0.12 % with one pass. With sweeps it is 0.29 %, and a windowed run of the
-10-min case is 0.44 % away from one window over everything, against 0.90 % before
-(``benchmarks/bench_windows.py``; without following, ``bench_windows_shift_no_follow.json``).
+case against 0.12 % with one pass. With sweeps it was 0.29 %, and a windowed run of the
+10-min case 0.44 % away from one window over everything, against 0.90 % before
+(``benchmarks/bench_windows.py`` then; without following).
 IDF1 was unchanged within noise (``benchmarks/bench_accuracy.py``, without following): on
 ``stopgo``, 0.817 against 0.822 on seeds 1–3 and 0.857 against 0.854 on seeds 4–7;
 ``free`` and ``dense`` the same to 1e-4. The time was about the same (the hour's default
@@ -32,16 +32,18 @@ tracks every sensor's offset is estimated over all the data, followed in time wh
 (:func:`flowtrack.clocks.estimate_offsets`); the other sweeps run on corrected times, the
 second costed from the first's tracks. The first sweep is thus both the clock sweep and
 the re-weighting's first. Until this release a sweep on corrected times from the bare
-detections came between them; it changed 1.2 % of the hour's detections, and leaving it
-out takes a fifth off the hour's time (88.6 s against 73.7 s for the fit, back to back,
-the same IDF1 0.995) with mean IDF1 within the seeds' spread: ``stopgo`` 0.845 against
-0.845 on seeds 1–3 and 0.891 against 0.893 on seeds 4–7, ``free`` and ``dense`` within
-5e-4, NGSIM's cases within 0.003 (``benchmarks/bench_accuracy.py``, ``bench_ngsim.py``).
-Measured when this was introduced: the grid shift on the 10 min ``stopgo`` case went from
+detections came between them; it changed 1.2 % of the hour's detections. Without it the
+hour takes a fifth less time (2.5× one sweep's time against 3.1×, ``bench_windows.json``;
+a sixth in a back-to-back run of the fit, 73.7 s against 88.6 s), with the same IDF1,
+0.9947, and mean IDF1 within the seeds' spread elsewhere: ``stopgo`` 0.8449 against 0.8452
+on seeds 1–3 and 0.8910 against 0.8931 on seeds 4–7, ``free`` the same, ``dense`` 0.9951
+against 0.9946, NGSIM's cases within 0.0022 (``benchmarks/bench_accuracy.py``,
+``bench_ngsim.py``); the grid shift on the 10-min case is 0.47 % against 0.42 %. Measured
+when the clock sweep was introduced: the grid shift on the 10 min ``stopgo`` case went from
 2.7 % to 0.8 % of the assignments, in about the same time (the windowed fit, 25.8 s and
 25.7 s; ``benchmarks/bench_windows.py``); IDF1 on ``stopgo`` from 0.798 to 0.804, on
 ``dense`` from 0.986 to 0.984 (``benchmarks/bench_accuracy.py``). That sweep attaches no
-satellites (only its chains feed the estimate): since it stopped, the hour takes 76.3 s
+satellites (only its chains feed the estimate): when it stopped, the hour took 76.3 s
 against 83.6 s; of the 257 flow runs in the accuracy benchmarks' JSON files, 214 score the
 same IDF1 as at commit 460b22f to the last digit, and the means move by at most 0.0009 at
 the default clock faults, 0.003 with 100–200 ms of clock spread.
@@ -100,18 +102,18 @@ once over all the data, so a detection's links are priced alike in every window 
 every grid. How much moving the grid changes is measured by
 ``benchmarks/bench_windows.py`` (the 10 min ``stopgo`` case) and held by
 ``tests/test_windows.py`` (a 5 min one): the issue's 0.5 % with one sweep and with three
-without following. The sweeps do not converge: on the test's case 20 % and then 15 % of the
-detections change track from one sweep to the next (16 % and 12 % without following;
+without following. The sweeps do not converge: on the test's case 21 % and then 15 % of the
+detections change track from one sweep to the next (17 % and 13 % without following;
 ``sweeps_``; the command is in the README), so a fourth sweep changes the result again; on
-``stopgo`` it still gains a little (IDF1 0.8482 against 0.8452; 0.9949 / 0.9942 against
-0.9956 / 0.9946 on ``free`` / ``dense``, variant ``flow-4pass`` in
-``bench_accuracy_passes.json``). Predicting slow vehicles from their leaders' tracks
-(``LinkModel.follow_speed_mps``, on by default) ties a queue's tracks together, so a track
-that differs between two grids changes its followers' costs in the next sweep: the 10-min
-case's shift is 0.42 % with it and 0.29 % without (``bench_windows.json``,
-``bench_windows_shift_no_follow.json``), the test's case's 0.79 % against 0.38 %, over the
-0.5 %. Small cases move more in general: the test's 5-min case with four other simulator
-seeds moves 0.50–2.23 % without following, 0.74–2.45 % with it
+``stopgo`` it gains a little (IDF1 0.8451 against 0.8449, 0.8993 against 0.8910 on seeds
+4–7; 0.9949 / 0.9942 against 0.9956 / 0.9951 on ``free`` / ``dense``, variant
+``flow-4pass`` in ``bench_accuracy_passes.json``). Predicting slow vehicles from their
+leaders' tracks (``LinkModel.follow_speed_mps``, on by default) ties a queue's tracks
+together, so a track that differs between two grids changes its followers' costs in the
+next sweep: the 10-min case's shift is 0.47 % with it and 0.34 % without
+(``bench_windows.json``, ``bench_windows_shift_no_follow.json``), the test's case's 1.18 %
+against 0.29 %, over the 0.5 %. Small cases move more in general: the test's 5-min case
+with four other simulator seeds moves 0.81–1.93 % without following, 0.98–2.19 % with it
 (``bench_windows_shift_small.json``).
 
 Parallel windows. With ``n_jobs = 2`` a forked worker solves the second half of the grid
