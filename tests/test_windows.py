@@ -248,8 +248,8 @@ def test_grid_shift_changes_few_assignments_on_stopgo(
     # default, with followers predicted from their leaders' tracks, moves 1.18 % and 0.82 %,
     # held to 1.5 % and 1 % here: a track that differs changes its followers' predictions
     # (0.79 % and 0.46 % while a sweep from the bare detections on corrected times came
-    # before the re-costed ones). Without following this seed is one of the two of five that
-    # meet 0.5 %, with it none is (benchmarks/bench_windows.py --only shift-small).
+    # before the re-costed ones). Without following this seed is the one of five that meets
+    # 0.5 %, with it none is (benchmarks/bench_windows.py --only shift-small).
     sensors, detections, _ = stopgo
     t = detections["t_on"].to_numpy()
     model = LinkModel(follow_speed_mps=follow_speed_mps)
