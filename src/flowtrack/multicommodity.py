@@ -66,10 +66,10 @@ Size limits, measured on this 2-core machine (shared, load 2–6) with HiGHS on 
 slices of the paper's road (``benchmarks/bench_lp.py --scaling``): about 25–30 variables and
 7 conservation rows per detection; 8,000 detections → 0.20 M variables, 3.9–10 s in HiGHS,
 0.8 GiB peak; 16,800 → 0.45 M, 11–26 s, 1.4 GiB; 28,000 → 0.84 M, 24–53 s, 2.5 GiB;
-39,600 → 1.18 M, 39–79 s, 3.3 GiB (four runs; the machine's load moves the times up to 2×):
+39,600 → 1.18 M, 39–79 s, 3.3 GiB (five runs; the machine's load moves the times up to 2×):
 0.5–2 ms of HiGHS per detection, about 85–100 KiB of memory per detection. Clarabel takes
-10–14× HiGHS (146–244 s at 16,800). The LP assembly (corridors, commodity costs) takes 1–4 s,
-the first single-commodity solve 1.5–7 s.
+10–14× HiGHS (146–244 s at 16,800). The LP assembly (corridors, commodity costs) takes
+0.5–4 s, the first single-commodity solve 0.7–7 s.
 
 :data:`MAX_DETECTIONS` (40,000) is enforced: the method solves its whole input as one
 window — no sliding windows, since the carried-track machinery of :mod:`flowtrack.windows`

@@ -107,7 +107,8 @@ detections change track from one sweep to the next (17 % and 13 % without follow
 ``sweeps_``; the command is in the README), so a fourth sweep changes the result again; on
 ``stopgo`` it gains a little (IDF1 0.8451 against 0.8449, 0.8993 against 0.8910 on seeds
 4–7; 0.9949 / 0.9942 against 0.9956 / 0.9951 on ``free`` / ``dense``, variant
-``flow-4pass`` in ``bench_accuracy_passes.json``). Predicting slow vehicles from their
+``flow-4pass`` in ``bench_accuracy_passes.json`` and
+``bench_accuracy_heldout_4pass.json``). Predicting slow vehicles from their
 leaders' tracks (``LinkModel.follow_speed_mps``, on by default) ties a queue's tracks
 together, so a track that differs between two grids changes its followers' costs in the
 next sweep: the 10-min case's shift is 0.47 % with it and 0.34 % without
