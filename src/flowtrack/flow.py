@@ -47,7 +47,7 @@ from flowtrack.graph import (
 )
 from flowtrack.layout import Layout
 from flowtrack.predictors import TrackPredictor
-from flowtrack.solvers import FlowSolution, solve_flow
+from flowtrack.solvers import FlowSolution, objective, solve_flow
 
 
 def track_changes(old: np.ndarray | None, new: np.ndarray) -> int:
@@ -221,12 +221,8 @@ def solve_passes(
             log_null, split,
         )  # fmt: skip
         if made:
-            solution = replace(
-                solution,
-                flow=flow,
-                objective=float(graph.cost @ flow),
-                objective_int=int(graph.cost_int @ flow),
-            )
+            total, total_int = objective(graph, flow)
+            solution = replace(solution, flow=flow, objective=total, objective_int=total_int)
             chain = track_labels(graph, flow)
             identity, fresh, labels = _identities(chain, carried, context)
         rows[-1]["exchanges"] = made

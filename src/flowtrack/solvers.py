@@ -111,7 +111,17 @@ def check_flow(network, flow: np.ndarray) -> None:
         raise SolverError(f"flow is not conserved at node {int(np.flatnonzero(balance)[0])}")
 
 
-def _objective(network, flow: np.ndarray) -> tuple[float, int]:
+def objective(network, flow: np.ndarray) -> tuple[float, int]:
+    """Total cost of an integral ``flow`` on ``network`` (anything with ``cost`` and
+    ``cost_int`` per edge, e.g. a :class:`flowtrack.graph.FlowGraph`): in the costs' units
+    (nats for the flow graph) and in integer units, exactly.
+
+    Notes
+    -----
+    The float total is a NumPy sum of products, not ``np.dot``: a BLAS dot product of a
+    window's length (over 10,000 edges) wakes OpenBLAS's threads, which then spin for about
+    a tenth of a second on the other core, CPU time taken from a second job.
+    """
     used = np.flatnonzero(flow)
     cost, units = network.cost_int[used].astype(np.int64), flow[used].astype(np.int64)
     bound = int(np.abs(cost).max(initial=0)) * int(np.abs(units).max(initial=0)) * used.size
@@ -119,7 +129,7 @@ def _objective(network, flow: np.ndarray) -> tuple[float, int]:
         cost_int = int(np.dot(cost, units))  # cannot overflow
     else:
         cost_int = sum(int(c) * int(f) for c, f in zip(cost, units, strict=True))
-    return float(np.dot(flow[used], network.cost[used])), cost_int
+    return float(np.sum(flow[used] * network.cost[used])), cost_int
 
 
 @dataclass(frozen=True)
@@ -174,11 +184,11 @@ class Solver:
         flow, extra = self._flow(network)
         flow = np.asarray(flow, dtype=np.int32)
         check_flow(network, flow)
-        objective, objective_int = _objective(network, flow)
+        total, total_int = objective(network, flow)
         return FlowSolution(
             flow=flow,
-            objective=objective,
-            objective_int=objective_int,
+            objective=total,
+            objective_int=total_int,
             solver=self.NAME,
             solve_time_s=time.perf_counter() - start,
             **extra,
