@@ -309,6 +309,27 @@ def test_batched_filter_and_smoother_equal_one_track_at_a_time(model):
 
 
 @pytest.mark.parametrize("model", ["cv", "ca"])
+def test_prediction_is_the_matrix_product_and_independent_of_the_stack(model):
+    rng = np.random.default_rng(5)
+    n, k = 300, K.STATE_DIM[model]
+    x = rng.normal(0, 30, (n, k))
+    L = rng.normal(size=(n, k, k))
+    P = L @ np.swapaxes(L, -1, -2) + 0.1 * np.eye(k)
+    F, Q = K.MOTION_MODELS[model](rng.uniform(0, 60, n), rng.uniform(0.1, 3, n))
+    xp, Pp = K.predict(x, P, F, Q)
+    np.testing.assert_allclose(xp, np.einsum("nij,nj->ni", F, x), rtol=1e-13, atol=1e-12)
+    reference = np.einsum("nij,njk,nlk->nil", F, P, F) + Q
+    np.testing.assert_allclose(Pp, reference, rtol=1e-12, atol=1e-9)
+    # Row by row, and a broadcast F, give the stack's values to the last bit.
+    for i in (0, 17, n - 1):
+        xi, Pi = K.predict(x[i], P[i], F[i], Q[i])
+        assert np.array_equal(xi, xp[i]) and np.array_equal(Pi, Pp[i])
+    xb, Pb = K.predict(x, P, F[0], Q[0])
+    x0, P0 = K.predict(x[:1], P[:1], F[:1], Q[:1])
+    assert np.array_equal(xb[:1], x0) and np.array_equal(Pb[:1], P0)
+
+
+@pytest.mark.parametrize("model", ["cv", "ca"])
 def test_batched_steps_and_arrivals_equal_looped(model):
     rng = np.random.default_rng(11)
     n, k = 50, K.STATE_DIM[model]

@@ -252,9 +252,22 @@ def predict(x, P, F, Q) -> tuple[np.ndarray, np.ndarray]:
     x, P : the predicted state and covariance (broadcast shapes).
     """
     x = np.asarray(x, dtype=float)
-    x = (F @ x[..., None])[..., 0]
-    P = F @ np.asarray(P, dtype=float) @ np.swapaxes(F, -1, -2) + Q
+    F = np.asarray(F, dtype=float)
+    x = _product(F, x[..., None])[..., 0]
+    P = _product(_product(F, np.asarray(P, dtype=float)), np.swapaxes(F, -1, -2)) + Q
     return x, 0.5 * (P + np.swapaxes(P, -1, -2))
+
+
+def _product(A, B) -> np.ndarray:
+    """``A @ B`` over stacks of small matrices, summed over the inner index term by term:
+    numpy's ``matmul`` of a stack of 2×2 matrices costs about 0.3 µs a matrix, these
+    broadcast products a few hundredths, and the filter takes one step of every track at a
+    time. The terms are added in index order, so a row's result does not depend on the
+    stack it is in."""
+    out = A[..., :, :1] * B[..., None, 0, :]
+    for i in range(1, A.shape[-1]):
+        out = out + A[..., :, i : i + 1] * B[..., None, i, :]
+    return out
 
 
 def update(x, P, z, r) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
