@@ -8,7 +8,8 @@ of ``--jobs 2`` is counted: the peak of this process plus the worker's):
   lets about 1,850 through), read from CSV, tracked with ``WindowedFlowTracker`` (60 s windows,
   20 s overlap), written as the contract's CSV result: read / features / windows (build and
   solve, summed over windows) / result tables / write, per-window statistics, peak memory,
-  and, after the timing, IDF1 and track accuracy against the case's truth (detection level);
+  CPU time (every thread, and the worker of ``--jobs 2``), and, after the timing, IDF1 and
+  track accuracy against the case's truth (detection level);
   the defaults, one clock offset per sensor (``one-offset``), one pass without clocks
   (``one-pass``), the defaults without tail exchanges (``no-exchanges``) and without
   following the vehicle ahead (``no-follow``), or those of ``--variants``; and the KM
@@ -92,11 +93,20 @@ def _peak_mib() -> float:
     return peak_rss_mib() + worker / 1024.0
 
 
+def _cpu_s() -> float:
+    """CPU time (user + system, s) of this process's threads and its ended workers so far:
+    above the wall time where a library's threads work or spin beside the main one."""
+    return sum(
+        usage.ru_utime + usage.ru_stime
+        for usage in map(resource.getrusage, (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    )
+
+
 def run_km(folder: str, out: str) -> dict:
     """The KM baseline end to end on the same case: read, track, write (s)."""
     from flowtrack import io, solve
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), _cpu_s()
     sensors = io.read_sensors(Path(folder) / "sensors.csv")
     detections = io.read_detections(Path(folder) / "detections.csv", sensors)
     read = time.perf_counter()
@@ -113,6 +123,7 @@ def run_km(folder: str, out: str) -> dict:
         "fit_s": fitted - read,
         "write_s": written - fitted,
         "total_s": written - start,
+        "cpu_s": _cpu_s() - cpu,
         "peak_rss_mib": peak,
         **_identity_scores(folder, tracker.result_, sensors, detections),
     }
@@ -139,7 +150,7 @@ def run_end_to_end(folder: str, jobs: int, out: str, variant: str = "default") -
     from flowtrack.costs import LinkModel
     from flowtrack.windows import WindowedFlowTracker
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), _cpu_s()
     sensors = io.read_sensors(Path(folder) / "sensors.csv")
     detections = io.read_detections(Path(folder) / "detections.csv", sensors)
     read = time.perf_counter()
@@ -163,6 +174,7 @@ def run_end_to_end(folder: str, jobs: int, out: str, variant: str = "default") -
         **{f"{k}_s": v for k, v in tracker.timings_.items() if k != "total"},
         "write_s": written - fitted,
         "total_s": written - start,
+        "cpu_s": _cpu_s() - cpu,
         "window_build_s": _stats(solved["build_s"]),
         "window_solve_s": _stats(solved["solve_s"]),
         "window_free": _stats(solved["free"]),
@@ -376,7 +388,8 @@ def main(argv=None) -> int:
                         f"{row['read_s']:5.2f}  features {row['features_s']:5.2f}  windows "
                         f"{row['windows_s']:6.2f} (build {row['build_s']:6.2f} solve "
                         f"{row['solve_s']:6.2f})  result {row['result_s']:5.2f}  write "
-                        f"{row['write_s']:5.2f}  total {row['total_s']:6.2f} s  peak "
+                        f"{row['write_s']:5.2f}  total {row['total_s']:6.2f} s (CPU "
+                        f"{row['cpu_s']:6.2f} s)  peak "
                         f"{row['peak_rss_mib']:6.0f} MiB  IDF1 {row['idf1']:.4f}",
                         flush=True,
                     )
@@ -390,7 +403,8 @@ def main(argv=None) -> int:
             print(
                 f"{name:>9} km: {row['detections']:>8} det  read {row['read_s']:5.2f}  fit "
                 f"{row['fit_s']:6.2f}  write {row['write_s']:5.2f}  total {row['total_s']:6.2f} s"
-                f"  peak {row['peak_rss_mib']:6.0f} MiB  IDF1 {row['idf1']:.4f}",
+                f" (CPU {row['cpu_s']:6.2f} s)  peak {row['peak_rss_mib']:6.0f} MiB  IDF1 "
+                f"{row['idf1']:.4f}",
                 flush=True,
             )
         payload["km_end_to_end"] = km
