@@ -325,8 +325,9 @@ def test_prediction_is_the_matrix_product_and_independent_of_the_stack(model):
         xi, Pi = K.predict(x[i], P[i], F[i], Q[i])
         assert np.array_equal(xi, xp[i]) and np.array_equal(Pi, Pp[i])
     xb, Pb = K.predict(x, P, F[0], Q[0])
-    x0, P0 = K.predict(x[:1], P[:1], F[:1], Q[:1])
-    assert np.array_equal(xb[:1], x0) and np.array_equal(Pb[:1], P0)
+    stacked = np.broadcast_to(F[0], F.shape), np.broadcast_to(Q[0], Q.shape)
+    xs, Ps = K.predict(x, P, *stacked)
+    assert np.array_equal(xb, xs) and np.array_equal(Pb, Ps)
 
 
 @pytest.mark.parametrize("model", ["cv", "ca"])

@@ -259,11 +259,16 @@ def predict(x, P, F, Q) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _product(A, B) -> np.ndarray:
-    """``A @ B`` over stacks of small matrices, summed over the inner index term by term:
-    numpy's ``matmul`` of a stack of 2×2 matrices costs about 0.3 µs a matrix, these
-    broadcast products a few hundredths, and the filter takes one step of every track at a
-    time. The terms are added in index order, so a row's result does not depend on the
-    stack it is in."""
+    """``A @ B`` over stacks of small matrices, summed over the inner index term by term.
+
+    The filter steps every track at once, its ``F`` sliced from the steps' table of
+    :func:`cv_model` (a strided stack): there numpy's ``matmul`` takes about 0.4 µs a 2×2
+    matrix, and a prediction of 5,000 tracks 2.2 ms against 0.5 ms with these broadcast
+    products (300 tracks: 0.16 ms against 0.10 ms); on one to ten matrices the products take
+    twice matmul's 25–30 µs a call. The terms are added in index order, so a row's result
+    does not depend on the stack it is in."""
+    if A.shape[-1] != B.shape[-2]:
+        raise ValueError(f"inner dimensions differ: {A.shape} and {B.shape}")
     out = A[..., :, :1] * B[..., None, 0, :]
     for i in range(1, A.shape[-1]):
         out = out + A[..., :, i : i + 1] * B[..., None, i, :]

@@ -11,7 +11,7 @@ A *network* is any object with the attributes of :class:`Network` (``n_nodes`` a
 zero: the problem is a min-cost *circulation*, so the number of tracks is part of the
 optimum. Every backend minimises the same ``cost_int``, so wherever the integer optimum is
 unique (which the tie-breaking hash of :func:`flowtrack.graph.integer_costs` makes almost
-certain) they return the same flow, not only the same cost.
+certain) they return the same flow, not only the same cost. :func:`objective` prices a flow.
 
 Notes
 -----
@@ -113,14 +113,21 @@ def check_flow(network, flow: np.ndarray) -> None:
 
 def objective(network, flow: np.ndarray) -> tuple[float, int]:
     """Total cost of an integral ``flow`` on ``network`` (anything with ``cost`` and
-    ``cost_int`` per edge, e.g. a :class:`flowtrack.graph.FlowGraph`): in the costs' units
-    (nats for the flow graph) and in integer units, exactly.
+    ``cost_int`` per edge, e.g. a :class:`flowtrack.graph.FlowGraph`).
+
+    Returns
+    -------
+    float
+        In the costs' units (nats for the flow graph).
+    int
+        In integer units (``cost_int``), exactly.
 
     Notes
     -----
-    The float total is a NumPy sum of products, not ``np.dot``: a BLAS dot product of a
-    window's length (over 10,000 edges) wakes OpenBLAS's threads, which then spin for about
-    a tenth of a second on the other core, CPU time taken from a second job.
+    The float total is a NumPy sum of products, not ``np.dot``: a BLAS dot product over a
+    window's edges with flow (10,000 and more) wakes OpenBLAS's threads, which then spin for
+    about a tenth of a second on the other core, CPU time taken from a second job. The LP
+    backends keep ``np.dot`` over all edges: they take seconds, a tenth more is noise there.
     """
     used = np.flatnonzero(flow)
     cost, units = network.cost_int[used].astype(np.int64), flow[used].astype(np.int64)

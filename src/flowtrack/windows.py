@@ -31,9 +31,9 @@ noisy, and it moves with the grid. So the first sweep runs on the true times, fr
 tracks every sensor's offset is estimated over all the data, followed in time where it moves
 (:func:`flowtrack.clocks.estimate_offsets`); the other sweeps run on corrected times, the
 second costed from the first's tracks. The first sweep is thus both the clock sweep and
-the re-weighting's first. Until this release a sweep on corrected times from the bare
+the re-weighting's first. Until commit 35ddec9 a sweep on corrected times from the bare
 detections came between them; it changed 1.2 % of the hour's detections. Without it the
-hour took a fifth less time in that release's run (2.5× one sweep's time against 3.1×; a
+hour took a fifth less time in that commit's run (2.5× one sweep's time against 3.1×; a
 sixth in a back-to-back run of the fit, 73.7 s against 88.6 s), with the same IDF1,
 0.9947, and mean IDF1 within the seeds' spread elsewhere: ``stopgo`` 0.8449 against 0.8452
 on seeds 1–3 and 0.8910 against 0.8931 on seeds 4–7, ``free`` the same, ``dense`` 0.9951
