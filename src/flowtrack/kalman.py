@@ -261,12 +261,13 @@ def predict(x, P, F, Q) -> tuple[np.ndarray, np.ndarray]:
 def _product(A, B) -> np.ndarray:
     """``A @ B`` over stacks of small matrices, summed over the inner index term by term.
 
-    The filter steps every track at once, its ``F`` sliced from the steps' table of
-    :func:`cv_model` (a strided stack): there numpy's ``matmul`` takes about 0.4 µs a 2×2
-    matrix, and a prediction of 5,000 tracks 2.2 ms against 0.5 ms with these broadcast
-    products (300 tracks: 0.16 ms against 0.10 ms); on one to ten matrices the products take
-    twice matmul's 25–30 µs a call. The terms are added in index order, so a row's result
-    does not depend on the stack it is in."""
+    The filter steps every track at once, and numpy's ``matmul`` is slow per matrix over a
+    stack of 2×2 matrices: ``benchmarks/kalman_throughput.py`` times a CV prediction of
+    5,000 tracks at 0.61 ms against 1.31 ms with ``matmul`` (``kalman_throughput.json``
+    against ``kalman_throughput_5da680a.json``, run back to back). On a few matrices
+    ``matmul`` is quicker: a filter step of 10 tracks took 99 µs against 49 µs there. The
+    terms are added in index order, so a row's result does not depend on the stack it is
+    in."""
     if A.shape[-1] != B.shape[-2]:
         raise ValueError(f"inner dimensions differ: {A.shape} and {B.shape}")
     out = A[..., :, :1] * B[..., None, 0, :]

@@ -125,9 +125,11 @@ def objective(network, flow: np.ndarray) -> tuple[float, int]:
     Notes
     -----
     The float total is a NumPy sum of products, not ``np.dot``: a BLAS dot product over a
-    window's edges with flow (10,000 and more) wakes OpenBLAS's threads, which then spin for
-    about a tenth of a second on the other core, CPU time taken from a second job. The LP
-    backends keep ``np.dot`` over all edges: they take seconds, a tenth more is noise there.
+    window's edges with flow (10,000 and more) wakes OpenBLAS's threads, which then spin on
+    the other core. With ``np.dot`` here a single-job run of
+    ``benchmarks/bench_windows.py``'s hour used 1.46–1.49× its wall time in CPU
+    (``bench_windows_repeat_5da680a.json``), 1.00× without, CPU time taken from a second
+    job. The LP backends keep ``np.dot`` over all edges: their solves take seconds.
     """
     used = np.flatnonzero(flow)
     cost, units = network.cost_int[used].astype(np.int64), flow[used].astype(np.int64)

@@ -100,9 +100,10 @@ def track_states(
 
 FILTER_STEP_COST = 100.0
 """Fixed cost of one filter step over a batch of tracks, in units of one track's share of a
-step. ``benchmarks/kalman_throughput.py`` measures the ratio (``step_cost``: 61 µs fixed
-against 0.23 µs per track on the 2-core machine, 269); 100 was set when a track's share of
-a step cost more. The grouping changes only the speed, never the states."""
+step. ``benchmarks/kalman_throughput.py`` measures the ratio (``step_cost``: 91 µs fixed
+against 0.20 µs per track on the 2-core machine, 459, the fixed part loosely); 100 was set
+when a track's share of a step cost more. The grouping changes only the speed, never the
+states."""
 
 
 def _length_buckets(length: np.ndarray) -> np.ndarray:
