@@ -46,7 +46,11 @@ track where it has one (``LinkModel.follow_speed_mps``), else from the local tra
 
 JAM_SPACING_M = 6.5
 """Newell's jam spacing, m: front to front of two cars stopped in a queue (a car's ~4.5 m and
-the ~2 m gap the simulator's IDM keeps, ``min_gap_m``). A GUESS for real traffic."""
+the ~2 m gap the simulator's IDM keeps, ``min_gap_m``). A GUESS for real traffic. One spacing
+for every leader: the leader's own, from its magnetic length (the median of speed ×
+occupancy over its detections at 10 m/s or more, its excess over a car's 6.5 m added), scored
+IDF1 0.848 against 0.845 on ``bench_accuracy``'s ``stopgo`` seeds 1–3 but 0.887 against 0.891
+on seeds 4–7 (ad hoc runs, not kept)."""
 
 FOLLOW_SD_S, FOLLOW_CV, FOLLOW_STOP_PER_S = 0.1, 0.2, 0.04
 """Spread of a travel time ``τ`` predicted from the leader's track (:func:`follow_var`):
@@ -61,7 +65,11 @@ kept), by the windowed flow with following on ``bench_accuracy``'s ``stopgo`` se
 ``bench_ngsim``'s ``15m`` seeds 1–2 (those runs are not kept); ``stopgo`` seeds 4–7 and
 NGSIM at 8 m were not used. The earlier ``1 s ⊕ 20 %`` lost on NGSIM, where most slow hops
 are at 5–15 m/s and the vehicle's own state already predicts them to a tenth of a
-second."""
+second. Where the leader waited between two detections, its passing time in between is
+really one of two (before the wait or after it); taking those two as the density's parts,
+weighted by where the position falls between the detections, in place of the own prediction,
+scored 0.842–0.843 against 0.845 on ``stopgo`` seeds 1–3 for waits above 2, 6 or 15 s (ad
+hoc runs, not kept)."""
 
 
 OWN_WEIGHT = 0.2
@@ -352,7 +360,12 @@ class LeaderPaths:
     def travel(self, source: np.ndarray, dx_m: np.ndarray) -> np.ndarray:
         """Newell's travel time (s) over ``dx_m`` (m) from each source: its leader's from
         ``x + δ`` to ``x + dx + δ`` (``δ`` = :data:`JAM_SPACING_M`); NaN where the source has
-        no leader or the leader's track does not span that."""
+        no leader or the leader's track does not span that.
+
+        A travel time, not an arrival time: Newell's arrival ``t(x + δ) + τ`` needs the
+        wave's delay ``τ``, and with one ``τ`` (the median over the followers) it scored IDF1
+        0.822 against 0.845 on ``bench_accuracy``'s ``stopgo`` seeds 1–3 (ad hoc, not kept).
+        """
         source, dx = np.asarray(source), np.asarray(dx_m, dtype=float)
         lead, start = self.leader[source], self.x[source] + JAM_SPACING_M
         tau = self.time_at(lead, start + dx) - self.time_at(lead, start)
