@@ -68,8 +68,9 @@ are at 5–15 m/s and the vehicle's own state already predicts them to a tenth o
 second. Where the leader waited between two detections, its passing time in between is
 really one of two (before the wait or after it); taking those two as the density's parts,
 weighted by where the position falls between the detections, in place of the own prediction,
-scored 0.842–0.843 against 0.845 on ``stopgo`` seeds 1–3 for waits above 2, 6 or 15 s (ad
-hoc runs, not kept)."""
+scored 0.842–0.843 against 0.845 on ``stopgo`` seeds 1–3 for waits above 2, 6 or 15 s, and
+as three parts with the own one kept at :data:`OWN_WEIGHT`, 0.843 for waits above 2 or 6 s
+(ad hoc runs, not kept; the candidate search was not widened for the later mode)."""
 
 
 OWN_WEIGHT = 0.2
