@@ -12,7 +12,8 @@ of ``--jobs 2`` is counted: the peak of this process plus the worker's):
   track accuracy against the case's truth (detection level);
   the defaults, one clock offset per sensor (``one-offset``), one pass without clocks
   (``one-pass``), the defaults without tail exchanges (``no-exchanges``) and without
-  following the vehicle ahead (``no-follow``), or those of ``--variants``; and the KM
+  following the vehicle ahead (``no-follow``) and without the sensors' strength gains
+  (``no-gains``), or those of ``--variants``; and the KM
   baseline (``solve.tracker("km")``) end to end on the same case.
   ``--big`` adds a 4,600 s case of about 1.0 M detections.
 - ``scaling``: the first T seconds of the big case, T chosen for 1e3 … 1e6 detections;
@@ -139,6 +140,8 @@ VARIANTS = {
     "no-exchanges": {"exchanges": False},
     # Slow vehicles not predicted from their leaders' tracks (flowtrack solve --no-follow).
     "no-follow": {"model": {"follow_speed_mps": 0.0}},
+    # No strength gains calibrated (flowtrack solve --no-gains).
+    "no-gains": {"calibrate_gains": False},
 }
 """``WindowedFlowTracker`` settings of the ``hour`` variants; a ``model`` dict is the
 :class:`LinkModel` defaults with those values."""

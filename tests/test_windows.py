@@ -384,6 +384,7 @@ def test_cli_solve_flow_is_the_windowed_tracker(case_files, tmp_path, capsys):
         (["--method", "km", "--clock-memory", "21"], "--clock-memory: only for --method flow"),
         (["--method", "lp", "--no-exchanges"], "--no-exchanges: only for --method flow"),
         (["--method", "km", "--no-follow"], "--no-follow: only for --method flow"),
+        (["--method", "lp", "--no-gains"], "--no-gains: only for --method flow"),
     ],
 )
 def test_cli_solve_rejects_bad_options(case_files, tmp_path, capsys, extra, message):
@@ -411,4 +412,6 @@ def test_cli_clock_memory_reaches_the_tracker():
     assert "exchanges" not in options()
     assert options("--no-follow")["model"].follow_speed_mps == 0
     assert "model" not in options()  # the default LinkModel: following on
+    assert options("--no-gains")["calibrate_gains"] is False
+    assert "calibrate_gains" not in options()  # the tracker's default: gains calibrated
     assert LinkModel().follow_speed_mps == FOLLOW_SPEED_MPS > 0

@@ -158,6 +158,7 @@ def _solve_options(args) -> dict:
         "--clock-memory": args.clock_memory,
         "--no-exchanges": args.no_exchanges or None,
         "--no-follow": args.no_follow or None,
+        "--no-gains": args.no_gains or None,
     }
     if args.method != "flow":
         given = [name for name, value in flow_only.items() if value is not None]
@@ -193,6 +194,7 @@ def _solve_options(args) -> dict:
         **({} if args.clock_memory is None else {"clock_memory": args.clock_memory or None}),
         **({"exchanges": False} if args.no_exchanges else {}),
         **({"model": LinkModel(follow_speed_mps=0.0)} if args.no_follow else {}),
+        **({"calibrate_gains": False} if args.no_gains else {}),
     }
 
 
@@ -458,6 +460,13 @@ def build_parser() -> argparse.ArgumentParser:
         "following is more accurate in congestion, on the simulator's stop-and-go and on real "
         "NGSIM traffic, the same in free flow, but the result moves more with the window grid "
         "(benchmarks/README.md)",
+    )
+    p.add_argument(
+        "--no-gains",
+        action="store_true",
+        help="flow: do not estimate each sensor's strength gain from the first sweep's tracks "
+        "(flowtrack.gains, on by default): the signatures then compare less well across "
+        "sensors, which costs identity in stop-and-go queues (benchmarks/README.md)",
     )
     p.add_argument(
         "--motion",

@@ -31,7 +31,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pandas as pd
 
-from flowtrack import clocks, satellites
+from flowtrack import clocks, gains, satellites
 from flowtrack.costs import LinkModel
 from flowtrack.exchanges import exchange_tails
 from flowtrack.features import detection_features
@@ -339,6 +339,10 @@ class FlowTracker:
         and remove it from the detection times of the other passes and of the result; the
         second pass is costed from the first's tracks. With ``n_passes = 1``, one pass on
         the corrected times from the bare detections follows. Default True.
+    calibrate_gains : bool
+        With ``calibrate_clocks``, also estimate every sensor's strength gain from the same
+        first pass's chains (:mod:`flowtrack.gains`) and remove it from the log strengths the
+        other passes read. Default True.
     clock_memory : int or None
         Vehicles at a sensor over which a clock offset that moves (NTP resets) is followed
         (:func:`flowtrack.clocks.estimate_offsets` ``memory``); None: one offset per
@@ -360,10 +364,13 @@ class FlowTracker:
         exchanges cost there.
     features_ : DataFrame
         :func:`flowtrack.features.detection_features` of the detections, times corrected by
-        ``clock_offsets_``.
+        ``clock_offsets_``, log strengths by ``sensor_gains_``.
     clock_offsets_ : float array (n_sensors,)
         Estimated clock offset of each sensor, s (0 where not estimated or not significant;
         with ``clock_memory``, the median over the sensor's detections).
+    sensor_gains_ : float array (n_sensors,)
+        Estimated log gain of each sensor's strengths (dimensionless; 0 where not estimated,
+        :func:`flowtrack.gains.estimate_gains`).
     detection_offsets_ : float array (n_detections,)
         The clock offset removed from each detection's times, s.
     graph_ : FlowGraph
@@ -398,6 +405,7 @@ class FlowTracker:
         calibrate_clocks: bool = True,
         clock_memory: int | None = clocks.MEMORY,
         exchanges: bool = True,
+        calibrate_gains: bool = True,
     ):
         self.model = model
         self.solver = solver
@@ -405,6 +413,7 @@ class FlowTracker:
         self.window = window
         self.n_passes = n_passes
         self.calibrate_clocks = calibrate_clocks
+        self.calibrate_gains = calibrate_gains
         self.clock_memory = clock_memory
         self.exchanges = exchanges
 
@@ -430,6 +439,7 @@ class FlowTracker:
         settings = {"solver": self.solver, "max_skip": self.max_skip, "window": self.window}
         features_s = time.perf_counter() - start
         self.detection_offsets_ = np.zeros(len(raw))
+        self.sensor_gains_ = np.zeros(layout.n_sensors)
         stages = []
         if self.calibrate_clocks:
             first = solve_passes(raw, layout, model, n_passes=1, finish=False, **settings)
@@ -437,8 +447,12 @@ class FlowTracker:
             self.detection_offsets_ = clocks.estimate_offsets(
                 raw, first.chain, layout.n_sensors, self.clock_memory
             )
+            if self.calibrate_gains:
+                self.sensor_gains_ = gains.estimate_gains(raw, first.chain, layout.n_sensors)
         self.clock_offsets_ = clocks.sensor_offsets(raw, self.detection_offsets_, layout.n_sensors)
-        self.features_ = clocks.corrected_features(raw, self.detection_offsets_)
+        self.features_ = gains.corrected_features(
+            clocks.corrected_features(raw, self.detection_offsets_), self.sensor_gains_
+        )
         n_passes, predictor = max(int(self.n_passes), 1), None
         if self.calibrate_clocks and n_passes > 1:
             # The clock pass is the re-weighting's first: the next is costed from its tracks.

@@ -82,7 +82,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from flowtrack import clocks, costs, kalman, tracks
+from flowtrack import clocks, costs, gains, kalman, tracks
 from flowtrack.costs import LinkModel
 from flowtrack.features import MIN_OCCUPANCY_S, detection_features, local_speed
 from flowtrack.layout import Layout
@@ -177,9 +177,10 @@ class KMTracker:
         with :func:`flowtrack.costs.fit_link_model` and the association run again.
     calibrate_clocks : bool
         Not in the paper (default False): after a first association, estimate every sensor's
-        clock offset from its tracks as the flow method does (:mod:`flowtrack.clocks`),
-        remove it from the detection times and associate again; the result's times are
-        corrected. For a comparison in which only the optimisation (and the break prior,
+        clock offset and strength gain from its tracks as the flow method does
+        (:mod:`flowtrack.clocks`, :mod:`flowtrack.gains`), remove them from the detection
+        times and log strengths and associate again; the result's times are corrected. For
+        a comparison in which only the optimisation (and the break prior,
         :data:`KM_P_BREAK`) differs.
 
     Attributes
@@ -197,6 +198,8 @@ class KMTracker:
     clock_offsets_ : ndarray of float (n_sensors,)
         Estimated clock offset of each sensor, s (zeros unless ``calibrate_clocks``; the
         median over the sensor's detections where its offset moved).
+    sensor_gains_ : ndarray of float (n_sensors,)
+        Estimated log gain of each sensor's strengths (zeros unless ``calibrate_clocks``).
     timings_ : dict
         Seconds spent in ``features``, ``prefilter``, ``associate`` (all passes), ``result``,
         and ``total``; ``build`` (features + prefilter) and ``solve`` (associate) as every
@@ -262,11 +265,15 @@ class KMTracker:
 
         timings["prefilter"] = timings["associate"] = 0.0
         self.clock_offsets_ = np.zeros(geo.n_sensors)
+        self.sensor_gains_ = np.zeros(geo.n_sensors)
         labels, model, drop = self._associate(feats, geo, timings)
         if self.calibrate_clocks:
             offsets = clocks.estimate_offsets(feats, labels, geo.n_sensors, clocks.MEMORY)
             self.clock_offsets_ = clocks.sensor_offsets(feats, offsets, geo.n_sensors)
-            feats = clocks.corrected_features(feats, offsets)
+            self.sensor_gains_ = gains.estimate_gains(feats, labels, geo.n_sensors)
+            feats = gains.corrected_features(
+                clocks.corrected_features(feats, offsets), self.sensor_gains_
+            )
             labels, model, drop = self._associate(feats, geo, timings)
 
         clock = time.perf_counter()

@@ -48,6 +48,10 @@ against 83.6 s; of the 257 flow runs in the accuracy benchmarks' JSON files, 214
 same IDF1 as at commit 460b22f to the last digit, and the means move by at most 0.0009 at
 the default clock faults, 0.003 with 100–200 ms of clock spread.
 
+Gains. A sensor's strength gain belongs to the sensor too: the first sweep's chains also give
+every sensor's gain over all the data (:func:`flowtrack.gains.estimate_gains`), removed from
+the log strengths the other sweeps read (``calibrate_gains``).
+
 Windows
 -------
 Window ``k`` spans ``[s_k, s_k + window_s]`` with ``s_k = origin + k (window_s − overlap_s)``
@@ -138,7 +142,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pandas as pd
 
-from flowtrack import clocks, costs, satellites
+from flowtrack import clocks, costs, gains, satellites
 from flowtrack._arrays import ragged_arange
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features, local_speed
@@ -708,6 +712,10 @@ class WindowedFlowTracker:
         and of the result; the second sweep is costed from the first's tracks. With
         ``n_passes = 1``, one sweep on the corrected times from the bare detections follows.
         Default True.
+    calibrate_gains : bool
+        With ``calibrate_clocks``, also estimate every sensor's strength gain from the same
+        first sweep's chains (:mod:`flowtrack.gains`) and remove it from the log strengths
+        the other sweeps read. Default True.
     clock_memory : int or None
         Vehicles at a sensor over which a clock offset that moves (NTP resets) is followed
         (:func:`flowtrack.clocks.estimate_offsets` ``memory``); None: one offset per
@@ -733,10 +741,13 @@ class WindowedFlowTracker:
     n_tracks_ : int
     features_ : DataFrame
         :func:`flowtrack.features.detection_features` of the detections, times corrected by
-        ``clock_offsets_``.
+        ``clock_offsets_``, log strengths by ``sensor_gains_``.
     clock_offsets_ : float array (n_sensors,)
         Each sensor's clock offset estimated from all the tracks, s (0 if not estimated;
         with ``clock_memory``, the median over the sensor's detections).
+    sensor_gains_ : float array (n_sensors,)
+        Each sensor's log strength gain estimated from all the tracks (dimensionless; 0 if
+        not estimated, :func:`flowtrack.gains.estimate_gains`).
     detection_offsets_ : float array (n_detections,)
         The clock offset removed from each detection's times, s.
     windows_ : DataFrame
@@ -779,6 +790,7 @@ class WindowedFlowTracker:
         exchanges: bool = True,
         n_jobs: int = 1,
         progress=None,
+        calibrate_gains: bool = True,
     ):
         self.model = model
         self.solver = solver
@@ -787,6 +799,7 @@ class WindowedFlowTracker:
         self.max_skip = max_skip
         self.n_passes = n_passes
         self.calibrate_clocks = calibrate_clocks
+        self.calibrate_gains = calibrate_gains
         self.clock_memory = clock_memory
         self.origin_s = origin_s
         self.exchanges = exchanges
@@ -819,6 +832,7 @@ class WindowedFlowTracker:
         grid = (self.window_s, self.overlap_s, self.origin_s)
         featured = time.perf_counter()
         self.detection_offsets_ = np.zeros(len(raw))
+        self.sensor_gains_ = np.zeros(layout.n_sensors)
         chain = None
         calibrate = bool(self.calibrate_clocks and len(raw))
         n_passes = max(int(self.n_passes), 1)
@@ -834,8 +848,12 @@ class WindowedFlowTracker:
             self.detection_offsets_ = clocks.estimate_offsets(
                 raw, chain, layout.n_sensors, self.clock_memory
             )
+            if self.calibrate_gains:
+                self.sensor_gains_ = gains.estimate_gains(raw, chain, layout.n_sensors)
         self.clock_offsets_ = clocks.sensor_offsets(raw, self.detection_offsets_, layout.n_sensors)
-        self.features_ = clocks.corrected_features(raw, self.detection_offsets_)
+        self.features_ = gains.corrected_features(
+            clocks.corrected_features(raw, self.detection_offsets_), self.sensor_gains_
+        )
         base = _problem(self.features_, layout, *settings, *grid, bool(self.exchanges))
 
         def predictor_from(chain, previous):
