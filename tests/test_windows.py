@@ -237,19 +237,19 @@ def test_progress_never_steps_back(scene):
 
 @pytest.mark.parametrize(
     "n_passes, follow_speed_mps, shift, to_global",
-    [(1, 0.0, 0.005, 0.005), (3, 0.0, 0.005, 0.01), (3, FOLLOW_SPEED_MPS, 0.015, 0.01)],
+    [(1, 0.0, 0.005, 0.005), (3, 0.0, 0.005, 0.01), (3, FOLLOW_SPEED_MPS, 0.01, 0.01)],
 )
 def test_grid_shift_changes_few_assignments_on_stopgo(
     stopgo, n_passes, follow_speed_mps, shift, to_global
 ):
-    # The issue's 0.5 %, with one sweep (0.22 % here; 0.26 % from one window over
-    # everything) and with three without following (0.29 %; 0.28 %; 1.10 % and 1.11 % when
+    # The issue's 0.5 %, with one sweep (0.32 % here; 0.24 % from one window over
+    # everything) and with three without following (0.32 %; 0.37 %; 1.10 % and 1.11 % when
     # the passes ran inside each window, re-costed from the window's own tracks). The
-    # default, with followers predicted from their leaders' tracks, moves 1.18 % and 0.82 %,
-    # held to 1.5 % and 1 % here: a track that differs changes its followers' predictions
-    # (0.79 % and 0.46 % while a sweep from the bare detections on corrected times came
-    # before the re-costed ones). Without following this seed is the one of five that meets
-    # 0.5 %, with it none is (benchmarks/bench_windows.py --only shift-small).
+    # default, with followers predicted from their leaders' tracks, moves 0.67 % and 0.57 %,
+    # held to 1 % here: a track that differs changes its followers' predictions (1.18 % and
+    # 0.82 % before the sensor gains were calibrated). Without following this seed is the
+    # one of five that meets 0.5 %, with it none is (benchmarks/bench_windows.py --only
+    # shift-small).
     sensors, detections, _ = stopgo
     t = detections["t_on"].to_numpy()
     model = LinkModel(follow_speed_mps=follow_speed_mps)

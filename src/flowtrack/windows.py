@@ -106,19 +106,18 @@ once over all the data, so a detection's links are priced alike in every window 
 every grid. How much moving the grid changes is measured by
 ``benchmarks/bench_windows.py`` (the 10 min ``stopgo`` case) and held by
 ``tests/test_windows.py`` (a 5 min one): the issue's 0.5 % with one sweep and with three
-without following. The sweeps do not converge: on the test's case 21 % and then 15 % of the
-detections change track from one sweep to the next (17 % and 13 % without following;
-``sweeps_``; the command is in the README), so a fourth sweep changes the result again; on
-``stopgo`` it gains a little (IDF1 0.8451 against 0.8449, 0.8993 against 0.8910 on seeds
-4–7; 0.9949 / 0.9942 against 0.9956 / 0.9951 on ``free`` / ``dense``, variant
-``flow-4pass`` in ``bench_accuracy_passes.json`` and
-``bench_accuracy_heldout_4pass.json``). Predicting slow vehicles from their
-leaders' tracks (``LinkModel.follow_speed_mps``, on by default) ties a queue's tracks
-together, so a track that differs between two grids changes its followers' costs in the
-next sweep: the 10-min case's shift is 0.47 % with it and 0.34 % without
-(``bench_windows.json``, ``bench_windows_shift_no_follow.json``), the test's case's 1.18 %
-against 0.29 %, over the 0.5 %. Small cases move more in general: the test's 5-min case
-with four other simulator seeds moves 0.81–1.93 % without following, 0.98–2.19 % with it
+without following. The sweeps do not converge: on the test's case 19 % and then 15.5 % of
+the detections change track from one sweep to the next (16 % and 12 % without following;
+``sweeps_``; the command is in the README), so a fourth sweep changes the result again;
+on ``stopgo`` it gains a little (IDF1 0.8577 against 0.8557, 0.9119 against 0.9062 on seeds
+4–7; 0.9960 / 0.9959 against 0.9964 / 0.9953 on ``free`` / ``dense``, variant ``flow-4pass``
+in ``bench_accuracy_passes.json`` and ``bench_accuracy_heldout_4pass.json``). Predicting
+slow vehicles from their leaders' tracks (``LinkModel.follow_speed_mps``, on by default)
+ties a queue's tracks together, so a track that differs between two grids changes its
+followers' costs in the next sweep: the 10-min case's shift is 0.45 % with it and 0.33 % without
+(``bench_windows.json``, ``bench_windows_shift_no_follow.json``), the test's case's 0.67 %
+against 0.32 %, over the 0.5 %. Small cases move more in general: the test's 5-min case
+with four other simulator seeds moves 0.95–1.85 % without following, 0.78–2.06 % with it
 (``bench_windows_shift_small.json``).
 
 Parallel windows. With ``n_jobs = 2`` a forked worker solves the second half of the grid
