@@ -96,6 +96,16 @@ def make_scene(
     return sensors, detections, frame["vehicle"].to_numpy()
 
 
+def two_minutes_free(**sensing):
+    """Two minutes of free traffic on 300 m (simulator seed 5) with the sensing options given:
+    the clock and gain calibration tests' case, a fault switched off to plant a known one."""
+    from flowtrack.simulate import simulate
+
+    return simulate(
+        scenario="free", duration_s=120.0, seed=5, road={"length_m": 300.0}, sensing=sensing
+    )
+
+
 @pytest.fixture
 def scene():
     """A two-lane scene with faults: (sensors, Layout, detections, truth vehicle)."""

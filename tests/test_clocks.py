@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from conftest import two_minutes_free
 
 from flowtrack import clocks
 from flowtrack.flow import FlowTracker
@@ -12,13 +13,7 @@ from flowtrack.simulate import simulate
 @pytest.fixture(scope="module")
 def case_with_a_bad_clock():
     """Two minutes of free traffic on 300 m, clocks perfect but one sensor 150 ms ahead."""
-    sim = simulate(
-        scenario="free",
-        duration_s=120.0,
-        seed=5,
-        road={"length_m": 300.0},
-        sensing={"clock_sd_s": 0.0, "clock_outlier_rate": 0.0},
-    )
+    sim = two_minutes_free(clock_sd_s=0.0, clock_outlier_rate=0.0)
     layout = Layout.from_frame(sim.sensors)
     bad = int(np.flatnonzero(layout.line == 1)[6])
     detections = sim.detections.copy()

@@ -3,25 +3,19 @@
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import two_minutes_free
 
 from flowtrack import gains
 from flowtrack.flow import FlowTracker
 from flowtrack.km import KMTracker
 from flowtrack.layout import Layout
-from flowtrack.simulate import simulate
 from flowtrack.windows import WindowedFlowTracker
 
 
 @pytest.fixture(scope="module")
 def even_sensors():
     """Two minutes of free traffic on 300 m with every sensor's gain 1."""
-    sim = simulate(
-        scenario="free",
-        duration_s=120.0,
-        seed=5,
-        road={"length_m": 300.0},
-        sensing={"sensor_gain_sigma": 0.0},
-    )
+    sim = two_minutes_free(sensor_gain_sigma=0.0)
     return sim.detections, Layout.from_frame(sim.sensors)
 
 
