@@ -30,7 +30,8 @@ VARIANTS = {
     "km-break-1e-4": ("km", {"model": {"p_break": 1e-4}}),
 }
 """Benchmark names for a registered method with other options: ``km-clocks`` is the paper's
-KM given the flow method's clock estimate, so that only the optimisation (and the break
+KM given the flow method's sensor calibration (clock offsets and strength gains), so that
+only the optimisation (and the break
 prior) differs; ``flow-1pass``, ``flow-2pass`` and ``flow-4pass`` are the flow with other
 numbers of re-weighting sweeps than its three, to show what each buys; ``flow-one-offset``
 the flow with one clock offset per sensor (no moving offsets, :mod:`flowtrack.clocks`);

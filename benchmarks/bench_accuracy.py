@@ -10,7 +10,7 @@ Cases: the simulator's ``free``, ``dense`` and ``stopgo`` scenarios on the paper
 (1.64 km, two lanes, sensors every 15 m on three lines), 5 minutes each, seeds 1–3, default
 faults; simulated once into ``$FLOWTRACK_BENCH_CACHE`` (default /tmp/flowtrack-bench). Methods
 (``--methods``, default ``flow,km,km-clocks``: ``km-clocks`` is KM given the flow method's
-clock estimate, ``_scoring.VARIANTS``) with their default options, scored by
+sensor calibration, clocks and gains, ``_scoring.VARIANTS``) with their default options, scored by
 :func:`flowtrack.metrics.evaluate`: IDF1, IDP, IDR, track accuracy, ID switches,
 fragmentations, false tracks, count error, speed MAE (m/s) and the tracker's wall time (s).
 Prints every run, the mean per scenario and flow's identity errors (1 − IDF1) as a fraction

@@ -10,7 +10,7 @@ of ``--jobs 2`` is counted: the peak of this process plus the worker's):
   solve, summed over windows) / result tables / write, per-window statistics, peak memory,
   CPU time (every thread, and the worker of ``--jobs 2``), and, after the timing, IDF1 and
   track accuracy against the case's truth (detection level);
-  the defaults, one clock offset per sensor (``one-offset``), one pass without clocks
+  the defaults, one clock offset per sensor (``one-offset``), one pass without calibration
   (``one-pass``), the defaults without tail exchanges (``no-exchanges``) and without
   following the vehicle ahead (``no-follow``) and without the sensors' strength gains
   (``no-gains``), or those of ``--variants``; and the KM

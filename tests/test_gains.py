@@ -93,6 +93,21 @@ def test_estimate_needs_tracks_and_enough_vehicles_per_sensor():
     assert not gains.estimate_gains(features.iloc[:0], np.zeros(0, int), 6).any()
 
 
+def test_a_reference_too_small_once_rare_sensors_are_dropped_is_dropped_too():
+    # 12 tracks over sensors 0-3; 6 more pass sensors 0, 1 and 4, which too few tracks see:
+    # without sensor 4 their lines hold two detections each, too few to be a reference.
+    rows = [(k, s) for k in range(12) for s in range(4)]
+    rows += [(k, s) for k in range(12, 18) for s in (0, 1, 4)]
+    track, sensor = np.array(rows).T
+    rng = np.random.default_rng(2)
+    level = rng.normal(7.0, 0.35, 18)[track] + np.array([0.0, 0.2, -0.1, 0.05, 0.4])[sensor]
+    features = _frame(sensor, np.zeros(sensor.size, int), level + rng.normal(0, 0.3, track.size))
+    found = gains.estimate_gains(features, track, 5)
+    alone = track < 12
+    assert np.array_equal(found, gains.estimate_gains(features[alone], track[alone], 5))
+    assert found[4] == 0.0
+
+
 def test_a_wrong_link_does_not_move_the_estimate():
     rng = np.random.default_rng(1)
     n_tracks, n_sensors = 40, 10

@@ -17,7 +17,8 @@ tracks themselves. The final flow is then no longer the last graph's optimum;
 Clocks: the first pass runs on the raw times, and its tracks give each sensor's clock
 offset (:mod:`flowtrack.clocks`); the further passes run on corrected times, the second
 costed from the first's tracks (with one pass, a pass on corrected times from the bare
-detections follows the clock pass).
+detections follows the clock pass). The first pass's tracks also give each sensor's strength
+gain (:mod:`flowtrack.gains`), removed from the log strengths the further passes read.
 :func:`solve_passes` is that loop on its own, for a caller that solves windows
 (:mod:`flowtrack.windows`, which solves each window once per sweep, costed from a predictor
 made from the previous sweep's tracks).

@@ -15,7 +15,9 @@ lateral offset from that line), so at each detection the residual between its lo
 and the median of the track's log strengths on that line is the sensor's log gain relative
 to the sensors the track passed. The median over the tracks a sensor saw estimates it;
 removing the estimates and measuring again makes them consistent along the road. Only gains
-relative to the road are identifiable: the median over the sensors is removed.
+relative to the other sensors of the same line are identifiable (the reference is the
+track's own median on that line): a factor common to a whole line stays in the strengths, as
+it was before calibration, and the median over all the estimated sensors is removed.
 
 Gains are logs (natural log of the factor by which a sensor scales the field), so they are
 dimensionless and subtract from ``log_strength``. Medians keep the estimate robust to the
@@ -29,7 +31,8 @@ import numpy as np
 import pandas as pd
 
 MIN_VEHICLES = 10
-"""Tracks that must have passed a sensor before its gain is estimated."""
+"""Tracks that must have passed a sensor before its gain is estimated (counted as the chain
+detections there: a chain passes a sensor once)."""
 
 MIN_PER_LINE = 3
 """A track's detections on a line for their median to be a reference."""
@@ -67,18 +70,25 @@ def estimate_gains(features: pd.DataFrame, labels: np.ndarray, n_sensors: int) -
     line = features["line"].to_numpy().astype(np.int64)[rows]
     strength = features["log_strength"].to_numpy(dtype=float)[rows]
     # One group per track and line.
-    group = pd.Series(labels[rows].astype(np.int64) * (int(line.max()) + 1) + line)
-    enough = group.map(group.value_counts()).to_numpy() >= MIN_PER_LINE
-    if not enough.any():
-        return gains
-    sensor, strength, group = sensor[enough], strength[enough], group[enough]
-    seen = np.bincount(sensor, minlength=gains.size)[sensor] >= MIN_VEHICLES
-    sensor, strength, group = sensor[seen], strength[seen], group[seen]
+    group = labels[rows].astype(np.int64) * (int(line.max()) + 1) + line
+    # Dropping a rarely seen sensor's detections may leave a group too small to be a
+    # reference: the two conditions are applied until neither removes anything.
+    keep = np.isfinite(strength)
+    while True:
+        ids, counts = np.unique(group[keep], return_counts=True)
+        size = np.zeros(group.size, dtype=np.int64)
+        size[keep] = counts[np.searchsorted(ids, group[keep])]
+        kept = keep & (size >= MIN_PER_LINE)
+        kept &= np.bincount(sensor[kept], minlength=gains.size)[sensor] >= MIN_VEHICLES
+        if np.array_equal(kept, keep):
+            break
+        keep = kept
+    sensor, strength, group = sensor[keep], strength[keep], group[keep]
     if sensor.size == 0:
         return gains
     for _ in range(ITERATIONS):
         level = strength - gains[sensor]
-        reference = pd.Series(level).groupby(group.to_numpy()).transform("median").to_numpy()
+        reference = pd.Series(level).groupby(group).transform("median").to_numpy()
         median = pd.Series(level - reference).groupby(sensor).median()
         estimated = median.index.to_numpy()
         gains[estimated] += median.to_numpy()

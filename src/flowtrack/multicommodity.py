@@ -8,8 +8,9 @@ one and reports the gap.
 
 Formulation
 -----------
-A first single-commodity solve (:class:`flowtrack.flow.FlowTracker`, its passes and clock
-calibration) gives the tracks; its clock-corrected features are used throughout.
+A first single-commodity solve (:class:`flowtrack.flow.FlowTracker`, its passes and sensor
+calibration: clock offsets and strength gains) gives the tracks; its corrected features are
+used throughout.
 
 - **Tracked commodities** ``k = 1 … K``: one per first-pass track with at least
   ``min_detections`` chain detections. Each has its own source ``s_k`` and sink ``t_k`` with
@@ -731,7 +732,8 @@ class MultiCommodityTracker:
     min_detections : int
         Chain detections a first-pass track needs to become a tracked commodity. Default 3.
     calibrate_clocks : bool
-        Clock calibration of the first solve (its corrected times are used). Default True.
+        Sensor calibration of the first solve (its clock offsets and strength gains; its
+        corrected times and strengths are used). Default True.
     max_detections : int
         Larger inputs are refused (``ValueError``). Default :data:`MAX_DETECTIONS`.
 

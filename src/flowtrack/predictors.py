@@ -50,7 +50,7 @@ the ~2 m gap the simulator's IDM keeps, ``min_gap_m``). A GUESS for real traffic
 for every leader: the leader's own, from its magnetic length (the median of speed ×
 occupancy over its detections at 10 m/s or more, its excess over a car's 6.5 m added), scored
 IDF1 0.848 against 0.845 on ``bench_accuracy``'s ``stopgo`` seeds 1–3 but 0.887 against 0.891
-on seeds 4–7 (ad hoc runs, not kept)."""
+on seeds 4–7 (ad hoc runs before the sensor gains, da3da6c, not kept)."""
 
 FOLLOW_SD_S, FOLLOW_CV, FOLLOW_STOP_PER_S = 0.1, 0.2, 0.04
 """Spread of a travel time ``τ`` predicted from the leader's track (:func:`follow_var`):
@@ -70,7 +70,8 @@ really one of two (before the wait or after it); taking those two as the density
 weighted by where the position falls between the detections, in place of the own prediction,
 scored 0.842–0.843 against 0.845 on ``stopgo`` seeds 1–3 for waits above 2, 6 or 15 s, and
 as three parts with the own one kept at :data:`OWN_WEIGHT`, 0.843 for waits above 2 or 6 s
-(ad hoc runs, not kept; the candidate search was not widened for the later mode)."""
+(ad hoc runs before the sensor gains, da3da6c, not kept; the candidate search was not
+widened for the later mode)."""
 
 
 OWN_WEIGHT = 0.2
@@ -365,7 +366,8 @@ class LeaderPaths:
 
         A travel time, not an arrival time: Newell's arrival ``t(x + δ) + τ`` needs the
         wave's delay ``τ``, and with one ``τ`` (the median over the followers) it scored IDF1
-        0.822 against 0.845 on ``bench_accuracy``'s ``stopgo`` seeds 1–3 (ad hoc, not kept).
+        0.822 against 0.845 on ``bench_accuracy``'s ``stopgo`` seeds 1–3 (ad hoc, before the
+        sensor gains, da3da6c, not kept).
         """
         source, dx = np.asarray(source), np.asarray(dx_m, dtype=float)
         lead, start = self.leader[source], self.x[source] + JAM_SPACING_M

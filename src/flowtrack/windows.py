@@ -38,7 +38,7 @@ sixth in a back-to-back run of the fit, 73.7 s against 88.6 s), with the same ID
 0.9947, and mean IDF1 within the seeds' spread elsewhere: ``stopgo`` 0.8449 against 0.8452
 on seeds 1–3 and 0.8910 against 0.8931 on seeds 4–7, ``free`` the same, ``dense`` 0.9951
 against 0.9946, NGSIM's cases within 0.0022 (``benchmarks/bench_accuracy.py``,
-``bench_ngsim.py``); the grid shift on the 10-min case is 0.47 % against 0.42 %. Measured
+``bench_ngsim.py``); the grid shift on the 10-min case was 0.47 % against 0.42 %. Measured
 when the clock sweep was introduced: the grid shift on the 10 min ``stopgo`` case went from
 2.7 % to 0.8 % of the assignments, in about the same time (the windowed fit, 25.8 s and
 25.7 s; ``benchmarks/bench_windows.py``); IDF1 on ``stopgo`` from 0.798 to 0.804, on
