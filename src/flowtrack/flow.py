@@ -32,7 +32,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pandas as pd
 
-from flowtrack import clocks, gains, satellites
+from flowtrack import calibration, clocks, satellites
 from flowtrack.costs import LinkModel
 from flowtrack.exchanges import exchange_tails
 from flowtrack.features import detection_features
@@ -439,20 +439,18 @@ class FlowTracker:
         raw = detection_features(detections, layout, model.effective_length_m)
         settings = {"solver": self.solver, "max_skip": self.max_skip, "window": self.window}
         features_s = time.perf_counter() - start
-        self.detection_offsets_ = np.zeros(len(raw))
-        self.sensor_gains_ = np.zeros(layout.n_sensors)
-        stages = []
+        stages, chain = [], None
         if self.calibrate_clocks:
             first = solve_passes(raw, layout, model, n_passes=1, finish=False, **settings)
             stages.append(first.passes)
-            self.detection_offsets_ = clocks.estimate_offsets(
-                raw, first.chain, layout.n_sensors, self.clock_memory
-            )
-            if self.calibrate_gains:
-                self.sensor_gains_ = gains.estimate_gains(raw, first.chain, layout.n_sensors)
-        self.clock_offsets_ = clocks.sensor_offsets(raw, self.detection_offsets_, layout.n_sensors)
-        self.features_ = gains.corrected_features(
-            clocks.corrected_features(raw, self.detection_offsets_), self.sensor_gains_
+            chain = first.chain
+        (
+            self.detection_offsets_,
+            self.clock_offsets_,
+            self.sensor_gains_,
+            self.features_,
+        ) = calibration.calibrate(
+            raw, chain, layout.n_sensors, self.clock_memory, self.calibrate_gains
         )
         n_passes, predictor = max(int(self.n_passes), 1), None
         if self.calibrate_clocks and n_passes > 1:

@@ -82,7 +82,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from flowtrack import clocks, costs, gains, kalman, tracks
+from flowtrack import calibration, costs, kalman, tracks
 from flowtrack.costs import LinkModel
 from flowtrack.features import MIN_OCCUPANCY_S, detection_features, local_speed
 from flowtrack.layout import Layout
@@ -264,15 +264,11 @@ class KMTracker:
         timings["features"] = time.perf_counter() - clock
 
         timings["prefilter"] = timings["associate"] = 0.0
-        self.clock_offsets_ = np.zeros(geo.n_sensors)
-        self.sensor_gains_ = np.zeros(geo.n_sensors)
         labels, model, drop = self._associate(feats, geo, timings)
+        self.clock_offsets_, self.sensor_gains_ = np.zeros(geo.n_sensors), np.zeros(geo.n_sensors)
         if self.calibrate_clocks:
-            offsets = clocks.estimate_offsets(feats, labels, geo.n_sensors, clocks.MEMORY)
-            self.clock_offsets_ = clocks.sensor_offsets(feats, offsets, geo.n_sensors)
-            self.sensor_gains_ = gains.estimate_gains(feats, labels, geo.n_sensors)
-            feats = gains.corrected_features(
-                clocks.corrected_features(feats, offsets), self.sensor_gains_
+            _, self.clock_offsets_, self.sensor_gains_, feats = calibration.calibrate(
+                feats, labels, geo.n_sensors
             )
             labels, model, drop = self._associate(feats, geo, timings)
 

@@ -141,7 +141,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pandas as pd
 
-from flowtrack import clocks, costs, gains, satellites
+from flowtrack import calibration, clocks, costs, satellites
 from flowtrack._arrays import ragged_arange
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features, local_speed
@@ -830,8 +830,6 @@ class WindowedFlowTracker:
         settings = (model, self.solver, int(self.max_skip))
         grid = (self.window_s, self.overlap_s, self.origin_s)
         featured = time.perf_counter()
-        self.detection_offsets_ = np.zeros(len(raw))
-        self.sensor_gains_ = np.zeros(layout.n_sensors)
         chain = None
         calibrate = bool(self.calibrate_clocks and len(raw))
         n_passes = max(int(self.n_passes), 1)
@@ -844,14 +842,13 @@ class WindowedFlowTracker:
             first = replace(_problem(raw, layout, *settings, *grid, False), finish=False)
             state = self._sweep(first, "clocks", sweeps, summary, n_sweeps, None)
             chain = state.chain_labels()
-            self.detection_offsets_ = clocks.estimate_offsets(
-                raw, chain, layout.n_sensors, self.clock_memory
-            )
-            if self.calibrate_gains:
-                self.sensor_gains_ = gains.estimate_gains(raw, chain, layout.n_sensors)
-        self.clock_offsets_ = clocks.sensor_offsets(raw, self.detection_offsets_, layout.n_sensors)
-        self.features_ = gains.corrected_features(
-            clocks.corrected_features(raw, self.detection_offsets_), self.sensor_gains_
+        (
+            self.detection_offsets_,
+            self.clock_offsets_,
+            self.sensor_gains_,
+            self.features_,
+        ) = calibration.calibrate(
+            raw, chain, layout.n_sensors, self.clock_memory, self.calibrate_gains
         )
         base = _problem(self.features_, layout, *settings, *grid, bool(self.exchanges))
 
