@@ -444,14 +444,10 @@ class FlowTracker:
             first = solve_passes(raw, layout, model, n_passes=1, finish=False, **settings)
             stages.append(first.passes)
             chain = first.chain
-        (
-            self.detection_offsets_,
-            self.clock_offsets_,
-            self.sensor_gains_,
-            self.features_,
-        ) = calibration.calibrate(
+        cal = calibration.calibrate(
             raw, chain, layout.n_sensors, self.clock_memory, self.calibrate_gains
         )
+        self.detection_offsets_, self.clock_offsets_, self.sensor_gains_, self.features_ = cal
         n_passes, predictor = max(int(self.n_passes), 1), None
         if self.calibrate_clocks and n_passes > 1:
             # The clock pass is the re-weighting's first: the next is costed from its tracks.

@@ -842,14 +842,10 @@ class WindowedFlowTracker:
             first = replace(_problem(raw, layout, *settings, *grid, False), finish=False)
             state = self._sweep(first, "clocks", sweeps, summary, n_sweeps, None)
             chain = state.chain_labels()
-        (
-            self.detection_offsets_,
-            self.clock_offsets_,
-            self.sensor_gains_,
-            self.features_,
-        ) = calibration.calibrate(
+        cal = calibration.calibrate(
             raw, chain, layout.n_sensors, self.clock_memory, self.calibrate_gains
         )
+        self.detection_offsets_, self.clock_offsets_, self.sensor_gains_, self.features_ = cal
         base = _problem(self.features_, layout, *settings, *grid, bool(self.exchanges))
 
         def predictor_from(chain, previous):
