@@ -18,7 +18,13 @@ from flowtrack.graph import EdgeKind, build_graph
 from flowtrack.layout import Layout
 from flowtrack.simulate import simulate
 from flowtrack.solvers import solve_flow
-from flowtrack.windows import WindowedFlowTracker, _share, assignment_changes, window_grid
+from flowtrack.windows import (
+    WindowedFlowTracker,
+    _share,
+    assignment_changes,
+    available_jobs,
+    window_grid,
+)
 
 # Small windows so that the toy scenes (≈ 20 s of traffic) cross several boundaries.
 SMALL = {"window_s": 6.0, "overlap_s": 2.0}
@@ -385,6 +391,8 @@ def test_cli_solve_flow_is_the_windowed_tracker(case_files, tmp_path, capsys):
         (["--method", "lp", "--no-exchanges"], "--no-exchanges: only for --method flow"),
         (["--method", "km", "--no-follow"], "--no-follow: only for --method flow"),
         (["--method", "lp", "--no-gains"], "--no-gains: only for --method flow"),
+        (["--sweeps", "0"], "--sweeps must be 1 or more"),
+        (["--method", "km", "--sweeps", "2"], "--sweeps: only for --method flow"),
     ],
 )
 def test_cli_solve_rejects_bad_options(case_files, tmp_path, capsys, extra, message):
@@ -415,3 +423,39 @@ def test_cli_clock_memory_reaches_the_tracker():
     assert options("--no-gains")["calibrate_gains"] is False
     assert "calibrate_gains" not in options()  # the tracker's default: gains calibrated
     assert LinkModel().follow_speed_mps == FOLLOW_SPEED_MPS > 0
+    assert options("--sweeps", "2")["n_passes"] == 2 and "calibrate_clocks" not in options()
+    one = options("--sweeps", "1")  # one sweep: nothing to calibrate from
+    assert one["n_passes"] == 1 and one["calibrate_clocks"] is False
+    assert "n_passes" not in options()
+    assert options("--jobs", "1")["n_jobs"] == 1
+    assert options()["n_jobs"] == available_jobs()
+
+
+def test_available_jobs_follows_the_cpus(monkeypatch):
+    """Two processes where this one may use two CPUs and fork, else one."""
+    import multiprocessing
+
+    from flowtrack import windows
+
+    monkeypatch.setattr(windows.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["fork", "spawn"])
+    assert available_jobs() == 2
+    monkeypatch.setattr(windows.os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    assert available_jobs() == 1
+    monkeypatch.setattr(windows.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["spawn"])
+    assert available_jobs() == 1
+
+
+def test_sweeps_option_sets_the_sweeps_run(scene):
+    """``--sweeps 1`` runs one sweep on the sensors' own clocks and calibrates nothing,
+    ``--sweeps 2`` the clock sweep and one costed from its tracks (``sweeps_``)."""
+    from flowtrack.cli import _solve_options, build_parser
+
+    sensors, _, detections, _ = scene
+    for n, kinds in ((1, ["detections"]), (2, ["clocks", "tracks"])):
+        argv = ["solve", "d", "--layout", "s", "-o", "o", "--sweeps", str(n), "--window", "6s"]
+        args = build_parser().parse_args([*argv, "--overlap", "2s"])
+        tracker = WindowedFlowTracker(**_solve_options(args)).fit(detections, sensors)
+        assert tracker.sweeps_["kind"].tolist() == kinds
+        assert (tracker.sensor_gains_ == 0).all() == (n == 1)

@@ -20,7 +20,7 @@ from flowtrack.io import ContractError
 from flowtrack.multicommodity import LP_SOLVERS, InputTooLarge
 from flowtrack.solve import METHODS
 from flowtrack.solvers import SOLVERS
-from flowtrack.windows import OVERLAP_S, WINDOW_S
+from flowtrack.windows import OVERLAP_S, WINDOW_S, available_jobs
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -155,6 +155,7 @@ def _solve_options(args) -> dict:
         "--window": args.window,
         "--overlap": args.overlap,
         "--jobs": args.jobs,
+        "--sweeps": args.sweeps,
         "--clock-memory": args.clock_memory,
         "--no-exchanges": args.no_exchanges or None,
         "--no-follow": args.no_follow or None,
@@ -186,11 +187,15 @@ def _solve_options(args) -> dict:
         raise BadInput(f"--clock-memory must be a number of vehicles >= 0, got {args.clock_memory}")
     if not window > 0 or not 0 <= overlap < window:
         raise BadInput(f"need --window > 0 and 0 <= --overlap < --window, got {window}, {overlap}")
+    if args.sweeps is not None and args.sweeps < 1:
+        raise BadInput(f"--sweeps must be 1 or more, got {args.sweeps}")
     return {
         "window_s": window,
         "overlap_s": overlap,
         "solver": args.solver,
-        "n_jobs": args.jobs or 1,
+        "n_jobs": args.jobs or available_jobs(),
+        **({} if args.sweeps is None else {"n_passes": args.sweeps}),
+        **({"calibrate_clocks": False} if args.sweeps == 1 else {}),
         **({} if args.clock_memory is None else {"clock_memory": args.clock_memory or None}),
         **({"exchanges": False} if args.no_exchanges else {}),
         **({"model": LinkModel(follow_speed_mps=0.0)} if args.no_follow else {}),
@@ -436,7 +441,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--jobs",
         type=int,
         choices=[1, 2],
-        help="flow: processes solving windows at once; the result is the same (default 1)",
+        help="flow: processes solving windows at once; the result is the same (default 2 "
+        "where this process may use two CPUs or more and can fork, else 1)",
+    )
+    p.add_argument(
+        "--sweeps",
+        type=int,
+        metavar="N",
+        help="flow: sweeps over the window grid (default 3). The first runs on the sensors' "
+        "own clocks, and the sensors' clock offsets and strength gains are calibrated from "
+        "its tracks; each further sweep re-costs every window from the previous sweep's "
+        "tracks. On the benchmark hour with one job, one sweep (1: nothing calibrated) "
+        "takes about a third of three sweeps' time and two 0.75-0.9 of it, for less "
+        "accuracy (benchmarks/README.md has each one's)",
     )
     p.add_argument(
         "--clock-memory",

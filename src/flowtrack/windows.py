@@ -128,12 +128,15 @@ detections decided within the satellites' reach — equals the worker's at the s
 time; from there on every later window's input, hence its decision, is the same, and the
 worker's labels are taken over with their identities mapped. Every sweep is run so; the
 worker inherits the sweep's track predictor with the problem. The result is identical to the
-sequential run's (tested).
+sequential run's (tested). ``flowtrack solve`` runs two jobs where :func:`available_jobs`
+finds two CPUs; on the benchmark hour they take 0.6–0.7 of one job's time
+(``benchmarks/README.md``).
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
@@ -155,6 +158,17 @@ WINDOW_S = 60.0
 
 OVERLAP_S = 20.0
 """Default overlap of consecutive windows, s (half of it is look-ahead after the commit)."""
+
+
+def available_jobs() -> int:
+    """Processes :class:`WindowedFlowTracker` can usefully run here (its ``n_jobs``): 2
+    where this process may run on two CPUs or more and can fork (Linux, macOS), else 1.
+
+    The CLI's default; the estimator's own stays 1, as a library call may already run
+    beside other work. The result does not depend on it.
+    """
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return 2 if (cpus or 1) >= 2 and "fork" in mp.get_all_start_methods() else 1
 
 
 def window_grid(
