@@ -17,6 +17,7 @@ COLUMNS = ["detections", *SCORES, "seconds"]
 
 VARIANTS = {
     "km-clocks": ("km", {"calibrate_clocks": True}),
+    "flow-1sweep": ("flow", {"n_passes": 1, "calibrate_clocks": False}),
     "flow-1pass": ("flow", {"n_passes": 1}),
     "flow-2pass": ("flow", {"n_passes": 2}),
     "flow-4pass": ("flow", {"n_passes": 4}),
@@ -33,7 +34,8 @@ VARIANTS = {
 KM given the flow method's sensor calibration (clock offsets and strength gains), so that
 only the optimisation (and the break
 prior) differs; ``flow-1pass``, ``flow-2pass`` and ``flow-4pass`` are the flow with other
-numbers of re-weighting sweeps than its three, to show what each buys; ``flow-one-offset``
+numbers of re-weighting sweeps than its three, to show what each buys, and ``flow-1sweep``
+one sweep with nothing calibrated (``flowtrack solve --sweeps 1``); ``flow-one-offset``
 the flow with one clock offset per sensor (no moving offsets, :mod:`flowtrack.clocks`);
 ``flow-no-exchanges`` the flow without the tail exchanges in its last sweep
 (:mod:`flowtrack.exchanges`); ``flow-no-follow`` the flow without predicting slow vehicles from

@@ -13,7 +13,8 @@ of ``--jobs 2`` is counted: the peak of this process plus the worker's):
   the defaults, one clock offset per sensor (``one-offset``), one pass without calibration
   (``one-pass``), the defaults without tail exchanges (``no-exchanges``) and without
   following the vehicle ahead (``no-follow``) and without the sensors' strength gains
-  (``no-gains``), or those of ``--variants``; and the KM
+  (``no-gains``), the clock sweep and one more (``two-sweeps``, like the defaults with
+  every ``--jobs``), or those of ``--variants``; and the KM
   baseline (``solve.tracker("km")``) end to end on the same case.
   ``--big`` adds a 4,600 s case of about 1.0 M detections.
 - ``scaling``: the first T seconds of the big case, T chosen for 1e3 … 1e6 detections;
@@ -142,9 +143,14 @@ VARIANTS = {
     "no-follow": {"model": {"follow_speed_mps": 0.0}},
     # No strength gains calibrated (flowtrack solve --no-gains).
     "no-gains": {"calibrate_gains": False},
+    # The clock sweep and one sweep costed from its tracks (flowtrack solve --sweeps 2).
+    "two-sweeps": {"n_passes": 2},
 }
 """``WindowedFlowTracker`` settings of the ``hour`` variants; a ``model`` dict is the
 :class:`LinkModel` defaults with those values."""
+
+EVERY_JOBS = ("default", "two-sweeps")
+"""The variants run with every ``--jobs``; the others with one job."""
 
 
 def run_end_to_end(folder: str, jobs: int, out: str, variant: str = "default") -> dict:
@@ -336,7 +342,7 @@ def main(argv=None) -> int:
         choices=list(VARIANTS),
         default=list(VARIANTS),
         help=f"hour: the variants to run, of {list(VARIANTS)} (default: all); "
-        "'default' with every --jobs, the others with one job",
+        f"{' and '.join(EVERY_JOBS)} with every --jobs, the others with one job",
     )
     parser.add_argument("--big", action="store_true", help="also the 1.0 M-detection case")
     parser.add_argument("--repeat", type=int, default=2, help="end-to-end runs per setting")
@@ -378,7 +384,7 @@ def main(argv=None) -> int:
             settings = [
                 (variant, jobs)
                 for variant in args.variants
-                for jobs in (args.jobs if variant == "default" else [1])
+                for jobs in (args.jobs if variant in EVERY_JOBS else [1])
             ]
             for variant, jobs in settings:
                 for _ in range(args.repeat):
