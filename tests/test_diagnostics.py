@@ -167,3 +167,29 @@ def test_reports(faulty):
     for words in ("60 sensors on 3 lane lines (2 lanes)", "sensors without detections: s0_07"):
         assert words in text
     assert "s1_10 (line 1, x 150 m): clock offset" in text
+
+
+def test_strength_out_of_line_is_flagged():
+    """A sensor reading 0.4× or 2.5× its neighbours is flagged; the usual spread of gains
+    (10 % a sensor, 30 % an event) is not."""
+    detections, sensors = road(dead=(), chatter=(), offsets={})
+    rng = np.random.default_rng(4)
+    ids = sensors["sensor_id"].to_numpy()
+    gain = pd.Series(np.exp(0.1 * rng.standard_normal(ids.size)), index=ids)
+    gain[["s0_03", "s2_15"]] = [0.4, 2.5]
+    event = np.exp(0.3 * rng.standard_normal(len(detections)))
+    detections["strength_nT"] = 3000.0 * gain[detections["sensor_id"]].to_numpy() * event
+    s = diagnostics.survey(detections, sensors)
+    bad = s.suspicious.set_index("sensor_id")
+    assert sorted(bad.index) == ["s0_03", "s2_15"]
+    assert bad.loc["s0_03", "reason"] == "weak strength"
+    assert bad.loc["s2_15", "reason"] == "strong strength"
+    assert bad.loc["s0_03", "strength_ratio"] == pytest.approx(0.4, rel=0.15)
+    assert "s0_03 (line 0, x 45 m): weak strength" in s.to_text()
+    assert s.to_dict()["strength_ratios"]["s2_15"] == pytest.approx(2.5, rel=0.15)
+    # Zero or missing strengths are left out of the medians, not read as weak.
+    detections.loc[detections["sensor_id"] == "s1_05", "strength_nT"] = 0.0
+    s = diagnostics.survey(detections, sensors).sensors.set_index("sensor_id")
+    assert np.isnan(s.loc["s1_05", "strength_nT"]) and s.loc["s1_05", "strength_flag"] == ""
+    with pytest.raises(ValueError, match="strength_ratio"):
+        diagnostics.survey(detections, sensors, strength_ratio=1.0)

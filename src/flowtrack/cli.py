@@ -318,7 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Check detections and a sensor layout against the data contract, then print "
         "sensors, lane lines and lanes, detections per sensor, the time span (s), detection "
         "rates per lane line (per hour) and sensors that look wrong (too few or too many "
-        "detections, clocks apparently offset). Exit 0 when valid, 2 with the first error.",
+        "detections, a median field strength under 1/1.5 or over 1.5 times the neighbours' "
+        "on the line, clocks apparently offset). Exit 0 when valid, 2 with the first error.",
     )
     p.add_argument("detections", type=Path, help="detections table (CSV or Parquet)")
     p.add_argument("--layout", type=Path, required=True, help="sensor layout table")

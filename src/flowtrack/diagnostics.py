@@ -10,6 +10,16 @@ Counts out of line with the neighbours
     does not move it). A sensor is ``silent`` when it has no detection while that median is
     at least ``min_expected``, ``low`` or ``high`` when its count is below ``low`` or above
     ``high`` times the median (and the median is at least ``min_expected``).
+Strengths out of line with the neighbours
+    Each sensor's median field strength (over its detections with a positive, finite
+    ``strength_nT``) is compared with the median of the same ``neighbours``' medians: a
+    sensor is ``weak`` when its median is below ``1 / strength_ratio`` times
+    that reference, ``strong`` above ``strength_ratio`` times it (judged where the sensor
+    has at least ``min_expected`` such detections). Every vehicle of a lane passes the
+    sensors of a line alike, so their medians differ by the sensors' gains (about 10 % in
+    the simulator, ``sensing.sensor_gain_sigma``): a sensor off by half or double is
+    damaged, buried deeper, or configured with another gain. The trackers calibrate gains
+    of that small size themselves (:mod:`flowtrack.gains`); this flag is for the faults.
 Clocks apparently offset
     Two kinds of evidence on the offsets ``o`` (seconds) of the sensors' clocks:
 
@@ -66,7 +76,10 @@ class Survey:
     ``n_sensors, n_detections, per_h`` (detections per hour on the line) and
     ``per_sensor_per_h``; ``sensors``, one row per sensor: ``sensor_id, line, x_m`` (m),
     ``n_detections, per_h, neighbour_median, count_flag`` (``""``, ``"silent"``, ``"low"``,
-    ``"high"``), ``clock_offset_s`` (s, NaN without evidence) and ``clock_flag`` (bool).
+    ``"high"``), ``strength_nT`` (the sensor's median, nT; NaN without detections),
+    ``strength_ratio`` (it over its neighbours' median), ``strength_flag`` (``""``,
+    ``"weak"``, ``"strong"``), ``clock_offset_s`` (s, NaN without evidence) and
+    ``clock_flag`` (bool).
     """
 
     n_sensors: int
@@ -86,13 +99,14 @@ class Survey:
 
     @property
     def suspicious(self) -> pd.DataFrame:
-        """Sensors with a count flag or a clock flag, with the reason."""
+        """Sensors with a count, strength or clock flag, with the reason."""
         s = self.sensors
-        bad = s[(s["count_flag"] != "") | s["clock_flag"]].copy()
-        reason = np.where(bad["count_flag"] != "", bad["count_flag"] + " count", "")
+        bad = s[(s["count_flag"] != "") | (s["strength_flag"] != "") | s["clock_flag"]].copy()
+        count = np.where(bad["count_flag"] != "", bad["count_flag"] + " count", "")
+        strength = np.where(bad["strength_flag"] != "", bad["strength_flag"] + " strength", "")
         clock = np.where(bad["clock_flag"], "clock offset", "")
         bad["reason"] = [
-            ", ".join(p for p in pair if p) for pair in zip(reason, clock, strict=True)
+            ", ".join(p for p in parts if p) for parts in zip(count, strength, clock, strict=True)
         ]
         return bad[
             [
@@ -101,6 +115,7 @@ class Survey:
                 "x_m",
                 "n_detections",
                 "neighbour_median",
+                "strength_ratio",
                 "clock_offset_s",
                 "reason",
             ]
@@ -122,12 +137,14 @@ class Survey:
             ),
             "sensors_without_detections": self.silent,
             "suspicious": _records(self.suspicious),
-            "clock_offsets_s": {
-                k: _json(v)
-                for k, v in zip(
-                    self.sensors["sensor_id"], self.sensors["clock_offset_s"], strict=True
-                )
-            },
+            "strength_ratios": self._by_sensor("strength_ratio"),
+            "clock_offsets_s": self._by_sensor("clock_offset_s"),
+        }
+
+    def _by_sensor(self, column: str) -> dict:
+        return {
+            k: _json(v)
+            for k, v in zip(self.sensors["sensor_id"], self.sensors[column].tolist(), strict=True)
         }
 
     def to_text(self) -> str:
@@ -164,6 +181,7 @@ class Survey:
                     f"  {r.sensor_id} (line {r.line}, x {r.x_m:g} m): {r.reason}; "
                     f"{r.n_detections} detections vs neighbours' median "
                     f"{_num(r.neighbour_median)}, "
+                    f"strength {_num(r.strength_ratio)} x neighbours', "
                     f"clock offset {_num(r.clock_offset_s * 1000)} ms"
                 )
         return "\n".join(lines)
@@ -197,6 +215,7 @@ def survey(
     low: float = 0.5,
     high: float = 2.0,
     min_expected: float = 20.0,
+    strength_ratio: float = 1.5,
     clock_tolerance_s: float = 0.05,
     colocated_m: float = 1.0,
     v_min_mps: float = 0.5,
@@ -209,7 +228,7 @@ def survey(
     ----------
     detections : DataFrame
         Validated detections (:func:`flowtrack.io.read_detections`): ``sensor_id``, ``t_on``,
-        ``t_off`` (s), ``side``.
+        ``t_off`` (s), ``strength_nT`` (nT), ``side``.
     sensors : DataFrame
         Validated layout (:func:`flowtrack.io.read_sensors`): ``sensor_id, x_m, y_m, line``.
     neighbours : int
@@ -217,7 +236,11 @@ def survey(
     low, high : float
         Count flags below ``low`` × or above ``high`` × the neighbours' median.
     min_expected : float
-        Smallest neighbours' median (detections) for which a count is judged at all.
+        Smallest neighbours' median (detections) for which a count is judged at all, and
+        fewest detections with a strength for which a sensor's strength is judged.
+    strength_ratio : float
+        Strength flags below ``1 / strength_ratio`` × or above ``strength_ratio`` × the
+        neighbours' median of the sensors' median strengths (> 1).
     clock_tolerance_s : float
         Clock offsets beyond this (seconds) are flagged.
     colocated_m : float
@@ -251,6 +274,15 @@ def survey(
     flag[judged & (count == 0)] = "silent"
     flag[judged & (count > high * reference)] = "high"
 
+    if not strength_ratio > 1:
+        raise ValueError(f"strength_ratio must be above 1, got {strength_ratio}")
+    median_nT, n_strength = _median_strength(layout, sensor, detections["strength_nT"])
+    ratio = median_nT / _neighbour_median(layout, median_nT, neighbours)
+    strength_flag = np.full(layout.n_sensors, "", dtype=object)
+    strength_judged = (n_strength >= min_expected) & np.isfinite(ratio)
+    strength_flag[strength_judged & (ratio < 1.0 / strength_ratio)] = "weak"
+    strength_flag[strength_judged & (ratio > strength_ratio)] = "strong"
+
     offset = _clock_offsets(
         layout, sensor, t_on, side, colocated_m, v_min_mps, v_max_mps, min_pairs
     )
@@ -263,6 +295,9 @@ def survey(
             "per_h": count / hours,
             "neighbour_median": reference,
             "count_flag": flag,
+            "strength_nT": median_nT,
+            "strength_ratio": ratio,
+            "strength_flag": strength_flag,
             "clock_offset_s": offset,
             "clock_flag": np.abs(np.nan_to_num(offset)) > clock_tolerance_s,
         }
@@ -300,8 +335,9 @@ def _line_order(layout: Layout) -> tuple[np.ndarray, np.ndarray]:
     return order, np.arange(order.size) - first
 
 
-def _neighbour_median(layout: Layout, count: np.ndarray, k: int) -> np.ndarray:
-    """Median count of the ``k`` nearest sensors on each side along the same line."""
+def _neighbour_median(layout: Layout, value: np.ndarray, k: int) -> np.ndarray:
+    """Median ``value`` of the ``k`` nearest sensors on each side along the same line (NaN
+    values left out; NaN where none is left)."""
     order, _ = _line_order(layout)
     line = layout.line[order]
     steps = np.concatenate([np.arange(-k, 0), np.arange(1, k + 1)])
@@ -309,13 +345,26 @@ def _neighbour_median(layout: Layout, count: np.ndarray, k: int) -> np.ndarray:
     inside = (at >= 0) & (at < order.size)
     at = np.clip(at, 0, order.size - 1)
     same = inside & (line[at] == line[:, None])
-    values = np.where(same, count[order][at].astype(float), np.nan)
+    values = np.where(same, value[order][at].astype(float), np.nan)
     reference = np.full(order.size, np.nan)
-    has = same.any(axis=1)
+    has = np.isfinite(values).any(axis=1)
     reference[has] = np.nanmedian(values[has], axis=1)
     out = np.empty_like(reference)
     out[order] = reference
     return out
+
+
+def _median_strength(layout: Layout, sensor: np.ndarray, strength_nT) -> tuple:
+    """Each sensor's median strength (nT; NaN without any) over its detections with a
+    positive, finite one, and how many those are."""
+    strength = np.asarray(strength_nT, dtype=float)
+    ok = np.isfinite(strength) & (strength > 0)
+    n = np.bincount(sensor[ok], minlength=layout.n_sensors)
+    median = np.full(layout.n_sensors, np.nan)
+    if ok.any():
+        by_sensor = pd.Series(strength[ok]).groupby(sensor[ok]).median()
+        median[by_sensor.index.to_numpy()] = by_sensor.to_numpy()
+    return median, n
 
 
 # --------------------------------------------------------------------------- clocks
