@@ -432,11 +432,12 @@ def test_cli_clock_memory_reaches_the_tracker():
 
 
 def test_available_jobs_follows_the_cpus(monkeypatch):
-    """Two processes where this one may use two CPUs and fork, else one."""
+    """Two processes on Linux where this one may use two CPUs and fork, else one."""
     import multiprocessing
 
     from flowtrack import windows
 
+    monkeypatch.setattr(windows.sys, "platform", "linux")
     monkeypatch.setattr(windows.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
     monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["fork", "spawn"])
     assert available_jobs() == 2
@@ -444,6 +445,9 @@ def test_available_jobs_follows_the_cpus(monkeypatch):
     assert available_jobs() == 1
     monkeypatch.setattr(windows.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
     monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["spawn"])
+    assert available_jobs() == 1
+    monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["fork", "spawn"])
+    monkeypatch.setattr(windows.sys, "platform", "darwin")  # fork there may crash
     assert available_jobs() == 1
 
 

@@ -443,7 +443,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         choices=[1, 2],
         help="flow: processes solving windows at once; the result is the same (default 2 "
-        "where this process may use two CPUs or more and can fork, else 1)",
+        "on Linux where this process may use two CPUs or more, else 1)",
     )
     p.add_argument(
         "--sweeps",

@@ -137,6 +137,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
@@ -161,14 +162,18 @@ OVERLAP_S = 20.0
 
 
 def available_jobs() -> int:
-    """Processes :class:`WindowedFlowTracker` can usefully run here (its ``n_jobs``): 2
-    where this process may run on two CPUs or more and can fork (Linux, macOS), else 1.
+    """Processes :class:`WindowedFlowTracker` can usefully run here (its ``n_jobs``): 2 on
+    Linux where this process may run on two CPUs or more, else 1.
 
     The CLI's default; the estimator's own stays 1, as a library call may already run
-    beside other work. The result does not depend on it.
+    beside other work. The result does not depend on it. Linux only: the worker is forked,
+    and on macOS a forked process may crash in the system's libraries (Python's
+    :mod:`multiprocessing` documentation), so there two jobs are left to an explicit
+    ``n_jobs = 2``. CPU quotas (a container's ``--cpus``) are not seen: the affinity mask is.
     """
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return 2 if (cpus or 1) >= 2 and "fork" in mp.get_all_start_methods() else 1
+    if not sys.platform.startswith("linux") or "fork" not in mp.get_all_start_methods():
+        return 1
+    return 2 if len(os.sched_getaffinity(0)) >= 2 else 1
 
 
 def window_grid(
