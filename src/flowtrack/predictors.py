@@ -301,6 +301,13 @@ class TrackPredictor:
         Occupancy: the mean of the track's last :data:`OCCUPANCY_MEMORY` log occupancies.
         Strength: the track's last reading on the target's line where it has one, else the
         source's.
+
+        Rejected (ad hoc runs with the sensor gains, not kept; ``bench_accuracy``'s
+        ``stopgo``, IDF1 0.8557 on seeds 1–3 and 0.9062 on seeds 4–7 as it is): the mean of
+        the track's last 2, 4 or 8 log strengths on the target's line, its variance reduced
+        accordingly, scored 0.8501, 0.8579 and 0.8515 (4: 0.9065 on seeds 4–7); for a hop to
+        the other line of the source's cross-section, the source's own occupancy (the same
+        passage seen twice) without the speed-change variance, 0.8572 and 0.9021.
         """
         source, target = np.asarray(source), np.asarray(target)
         log_occ, occ_var, log_str, str_var, same = self._prior.signature(source, target, same_line)
@@ -367,7 +374,10 @@ class LeaderPaths:
         A travel time, not an arrival time: Newell's arrival ``t(x + δ) + τ`` needs the
         wave's delay ``τ``, and with one ``τ`` (the median over the followers) it scored IDF1
         0.822 against 0.845 on ``bench_accuracy``'s ``stopgo`` seeds 1–3 (ad hoc, before the
-        sensor gains, da3da6c, not kept).
+        sensor gains, da3da6c, not kept). The vehicle two ahead moved by ``2δ`` (13 m, near
+        the next sensor of a 15 m spacing, so less interpolated across a wait), in place of
+        the leader where it has one, scored 0.8517 against 0.8557 with the gains, the mean
+        of the two 0.8527 (ad hoc, not kept).
         """
         source, dx = np.asarray(source), np.asarray(dx_m, dtype=float)
         lead, start = self.leader[source], self.x[source] + JAM_SPACING_M
