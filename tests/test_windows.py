@@ -4,6 +4,7 @@ optimum."""
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pandas as pd
@@ -329,6 +330,28 @@ def test_two_processes_give_the_sequential_result():
     )
     corrected = two.sweeps_["kind"] != "clocks"
     assert two.windows_["build_s"].sum() == pytest.approx(two.sweeps_["build_s"][corrected].sum())
+
+
+def _killed(first):
+    os._exit(3)  # as the kernel's out-of-memory killer would end the worker
+
+
+def _failing(first):
+    raise MemoryError("the worker ran out of memory")
+
+
+@pytest.mark.parametrize("worker", [_killed, _failing])
+def test_a_failed_worker_leaves_its_windows_to_this_process(monkeypatch, worker):
+    """Two jobs never fail where one would not: a worker killed or failing is warned about,
+    and this process solves its windows to the sequential result."""
+    sensors, detections, _ = make_scene(3, n_vehicles=60, n_false=15)
+    kw = {"window_s": 6.0, "overlap_s": 2.0, "n_passes": 1}
+    one = WindowedFlowTracker(**kw).fit(detections, sensors)
+    monkeypatch.setattr(windows, "_speculate", worker)  # the forked worker runs it
+    with pytest.warns(RuntimeWarning, match="second process solving windows failed"):
+        two = WindowedFlowTracker(n_jobs=2, **kw).fit(detections, sensors)
+    assert np.array_equal(one.labels_, two.labels_)
+    assert two.windows_["process"].sum() == 0
 
 
 @pytest.mark.parametrize("n_passes, follow_speed_mps", [(1, 0.0), (2, 15.0)])

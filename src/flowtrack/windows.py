@@ -128,7 +128,9 @@ detections decided within the satellites' reach — equals the worker's at the s
 time; from there on every later window's input, hence its decision, is the same, and the
 worker's labels are taken over with their identities mapped. Every sweep is run so; the
 worker inherits the sweep's track predictor with the problem. The result is identical to the
-sequential run's (tested). ``flowtrack solve`` runs two jobs where :func:`available_jobs`
+sequential run's (tested). Where the worker fails (a fork refused, the worker killed for
+memory), a ``RuntimeWarning`` says so and this process solves its half: two jobs do not fail
+where one would not (tested). ``flowtrack solve`` runs two jobs where :func:`available_jobs`
 finds two CPUs; on the benchmark hour they take 0.6–0.7 of one job's time
 (``benchmarks/README.md``).
 """
@@ -139,6 +141,7 @@ import multiprocessing as mp
 import os
 import sys
 import time
+import warnings
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 
@@ -642,13 +645,33 @@ def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict]]:
     # The repair runs while the worker still finishes: give this process a little more.
     half = min(total // 2 + 2, total - 1)
     _SHARED["problem"] = p
+    speculated = failure = None
     try:
         with ProcessPoolExecutor(1, mp_context=mp.get_context("fork")) as pool:
-            future = pool.submit(_speculate, half)
+            # The worker's half is only a guess of what this process decides next: whatever
+            # stops it (a fork refused, a worker killed for memory), this process solves
+            # that half itself. An error of the windows themselves then comes from here.
+            try:
+                future = pool.submit(_speculate, half)
+            except Exception as exc:
+                future, failure = None, exc
             records = _run_windows(p, state, range(half), progress)
-            labels, satellite, when, next_id, snapshots, spec = future.result()
+            if future is not None:
+                try:
+                    speculated = future.result()
+                except Exception as exc:
+                    failure = exc
     finally:
         _SHARED.clear()
+    if speculated is None:
+        warnings.warn(
+            f"the second process solving windows failed ({failure!r}); this one solves its windows",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        records += _run_windows(p, state, range(half, total), progress)
+        return state, records
+    labels, satellite, when, next_id, snapshots, spec = speculated
     for k in range(half, total):
         records.append(_solve_window(p, state, k))
         if progress is not None:
