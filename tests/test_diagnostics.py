@@ -187,9 +187,18 @@ def test_strength_out_of_line_is_flagged():
     assert bad.loc["s0_03", "strength_ratio"] == pytest.approx(0.4, rel=0.15)
     assert "s0_03 (line 0, x 45 m): weak strength" in s.to_text()
     assert s.to_dict()["strength_ratios"]["s2_15"] == pytest.approx(2.5, rel=0.15)
-    # Zero or missing strengths are left out of the medians, not read as weak.
+    # Zero or missing strengths are left out of the medians, not read as weak; a sensor
+    # with too few strengths is not judged, and does not judge its neighbours.
     detections.loc[detections["sensor_id"] == "s1_05", "strength_nT"] = 0.0
+    on = detections.index[detections["sensor_id"] == "s1_08"]
+    detections.loc[on[::2], "strength_nT"] = np.nan
+    few = detections.index[detections["sensor_id"] == "s1_12"]
+    detections.loc[few[10:], "strength_nT"] = np.nan
+    detections.loc[few[:10], "strength_nT"] *= 3.0
     s = diagnostics.survey(detections, sensors).sensors.set_index("sensor_id")
     assert np.isnan(s.loc["s1_05", "strength_nT"]) and s.loc["s1_05", "strength_flag"] == ""
+    assert np.isfinite(s.loc["s1_08", "strength_nT"]) and s.loc["s1_08", "strength_flag"] == ""
+    assert s.loc["s1_12", "strength_flag"] == ""  # 10 readings, under min_expected
+    assert (s["strength_flag"] != "").sum() == 2
     with pytest.raises(ValueError, match="strength_ratio"):
         diagnostics.survey(detections, sensors, strength_ratio=1.0)

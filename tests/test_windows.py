@@ -340,18 +340,34 @@ def _failing(first):
     raise MemoryError("the worker ran out of memory")
 
 
-@pytest.mark.parametrize("worker", [_killed, _failing])
-def test_a_failed_worker_leaves_its_windows_to_this_process(monkeypatch, worker):
-    """Two jobs never fail where one would not: a worker killed or failing is warned about,
-    and this process solves its windows to the sequential result."""
+def _refused(self, *args, **kwargs):
+    raise OSError(12, "Cannot allocate memory")  # fork() refused
+
+
+@pytest.mark.parametrize("failure", ["killed", "failing", "refused"])
+def test_a_failed_worker_leaves_its_windows_to_this_process(monkeypatch, failure):
+    """A worker killed, failing or never forked is warned about once, this process solves
+    its windows to the sequential result, and the later sweeps run in one process."""
     sensors, detections, _ = make_scene(3, n_vehicles=60, n_false=15)
-    kw = {"window_s": 6.0, "overlap_s": 2.0, "n_passes": 1}
+    kw = {"window_s": 6.0, "overlap_s": 2.0}
+    seen: list = []
     one = WindowedFlowTracker(**kw).fit(detections, sensors)
-    monkeypatch.setattr(windows, "_speculate", worker)  # the forked worker runs it
-    with pytest.warns(RuntimeWarning, match="second process solving windows failed"):
-        two = WindowedFlowTracker(n_jobs=2, **kw).fit(detections, sensors)
+    if failure == "refused":
+        monkeypatch.setattr(windows.ProcessPoolExecutor, "submit", _refused)
+    else:  # the forked worker runs the module's function
+        monkeypatch.setattr(windows, "_speculate", _killed if failure == "killed" else _failing)
+    with pytest.warns(RuntimeWarning, match="second process solving windows failed") as caught:
+        two = WindowedFlowTracker(n_jobs=2, progress=lambda *a: seen.append(a), **kw)
+        two.fit(detections, sensors)
+    assert len(caught) == 1  # the first sweep's; the others ran in one process
     assert np.array_equal(one.labels_, two.labels_)
     assert two.windows_["process"].sum() == 0
+    timing = ["build_s", "solve_s"]
+    pd.testing.assert_frame_equal(
+        one.windows_.drop(columns=timing), two.windows_.drop(columns=timing)
+    )
+    done = [d for d, _ in seen]
+    assert done == sorted(done) and seen[-1][0] == seen[-1][1]
 
 
 @pytest.mark.parametrize("n_passes, follow_speed_mps", [(1, 0.0), (2, 15.0)])
@@ -416,6 +432,8 @@ def test_cli_solve_flow_is_the_windowed_tracker(case_files, tmp_path, capsys):
         (["--method", "lp", "--no-gains"], "--no-gains: only for --method flow"),
         (["--sweeps", "0"], "--sweeps must be 1 or more"),
         (["--method", "km", "--sweeps", "2"], "--sweeps: only for --method flow"),
+        (["--sweeps", "1", "--no-gains"], "--no-gains: not with --sweeps 1"),
+        (["--sweeps", "1", "--clock-memory", "5", "--no-follow"], "--clock-memory, --no-follow"),
     ],
 )
 def test_cli_solve_rejects_bad_options(case_files, tmp_path, capsys, extra, message):
@@ -446,12 +464,22 @@ def test_cli_clock_memory_reaches_the_tracker():
     assert options("--no-gains")["calibrate_gains"] is False
     assert "calibrate_gains" not in options()  # the tracker's default: gains calibrated
     assert LinkModel().follow_speed_mps == FOLLOW_SPEED_MPS > 0
-    assert options("--sweeps", "2")["n_passes"] == 2 and "calibrate_clocks" not in options()
+    two = options("--sweeps", "2")
+    assert two["n_passes"] == 2 and "calibrate_clocks" not in two  # calibrated, as by default
     one = options("--sweeps", "1")  # one sweep: nothing to calibrate from
     assert one["n_passes"] == 1 and one["calibrate_clocks"] is False
     assert "n_passes" not in options()
-    assert options("--jobs", "1")["n_jobs"] == 1
-    assert options()["n_jobs"] == available_jobs()
+
+
+@pytest.mark.parametrize("cpus", [1, 2])
+def test_cli_jobs_default_to_the_available_ones(monkeypatch, cpus):
+    from flowtrack import cli
+
+    monkeypatch.setattr(cli, "available_jobs", lambda: cpus)
+    args = ["solve", "d.csv", "--layout", "s.csv", "-o", "o"]
+    assert cli._solve_options(cli.build_parser().parse_args(args))["n_jobs"] == cpus
+    given = cli.build_parser().parse_args([*args, "--jobs", "1"])
+    assert cli._solve_options(given)["n_jobs"] == 1
 
 
 def test_available_jobs_follows_the_cpus(monkeypatch):
@@ -482,7 +510,7 @@ def test_sweeps_option_sets_the_sweeps_run(scene):
     sensors, _, detections, _ = scene
     for n, kinds in ((1, ["detections"]), (2, ["clocks", "tracks"])):
         argv = ["solve", "d", "--layout", "s", "-o", "o", "--sweeps", str(n), "--window", "6s"]
-        args = build_parser().parse_args([*argv, "--overlap", "2s"])
+        args = build_parser().parse_args([*argv, "--overlap", "2s", "--jobs", "1"])
         tracker = WindowedFlowTracker(**_solve_options(args)).fit(detections, sensors)
         assert tracker.sweeps_["kind"].tolist() == kinds
         assert (tracker.sensor_gains_ == 0).all() == (n == 1)

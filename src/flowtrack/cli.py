@@ -189,6 +189,16 @@ def _solve_options(args) -> dict:
         raise BadInput(f"need --window > 0 and 0 <= --overlap < --window, got {window}, {overlap}")
     if args.sweeps is not None and args.sweeps < 1:
         raise BadInput(f"--sweeps must be 1 or more, got {args.sweeps}")
+    if args.sweeps == 1:
+        # One sweep is costed from the bare detections: nothing to calibrate, no track to
+        # follow or to exchange tails with.
+        moot = ["--clock-memory", "--no-exchanges", "--no-follow", "--no-gains"]
+        given = [name for name in moot if flow_only[name] is not None]
+        if given:
+            raise BadInput(
+                f"{', '.join(given)}: not with --sweeps 1, which calibrates nothing and "
+                "neither follows nor exchanges tracks"
+            )
     return {
         "window_s": window,
         "overlap_s": overlap,
@@ -452,9 +462,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="flow: sweeps over the window grid (default 3). The first runs on the sensors' "
         "own clocks, and the sensors' clock offsets and strength gains are calibrated from "
         "its tracks; each further sweep re-costs every window from the previous sweep's "
-        "tracks. On the benchmark hour with one job, one sweep (1: nothing calibrated) "
-        "takes about a third of three sweeps' time and two 0.75-0.9 of it, for less "
-        "accuracy (benchmarks/README.md has each one's)",
+        "tracks. On the benchmark hour, one sweep (1: nothing calibrated, no tail "
+        "exchanges, no following) took about a third of three sweeps' time with one job, "
+        "two sweeps 0.75-0.95 of it (0.6-0.75 with two jobs), for less accuracy "
+        "(benchmarks/README.md has each one's)",
     )
     p.add_argument(
         "--clock-memory",

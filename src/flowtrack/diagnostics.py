@@ -14,8 +14,9 @@ Strengths out of line with the neighbours
     Each sensor's median field strength (over its detections with a positive, finite
     ``strength_nT``) is compared with the median of the same ``neighbours``' medians: a
     sensor is ``weak`` when its median is below ``1 / strength_ratio`` times
-    that reference, ``strong`` above ``strength_ratio`` times it (judged where the sensor
-    has at least ``min_expected`` such detections). Every vehicle of a lane passes the
+    that reference, ``strong`` above ``strength_ratio`` times it (judged, and counted in
+    its neighbours' references, where the sensor has at least ``min_expected`` such
+    detections). Every vehicle of a lane passes the
     sensors of a line alike, so their medians differ by the sensors' gains (about 10 % in
     the simulator, ``sensing.sensor_gain_sigma``): a sensor off by half or double is
     damaged, buried deeper, or configured with another gain. The trackers calibrate gains
@@ -76,7 +77,8 @@ class Survey:
     ``n_sensors, n_detections, per_h`` (detections per hour on the line) and
     ``per_sensor_per_h``; ``sensors``, one row per sensor: ``sensor_id, line, x_m`` (m),
     ``n_detections, per_h, neighbour_median, count_flag`` (``""``, ``"silent"``, ``"low"``,
-    ``"high"``), ``strength_nT`` (the sensor's median, nT; NaN without detections),
+    ``"high"``), ``strength_nT`` (the sensor's median, nT; NaN without a positive, finite
+    one),
     ``strength_ratio`` (it over its neighbours' median), ``strength_flag`` (``""``,
     ``"weak"``, ``"strong"``), ``clock_offset_s`` (s, NaN without evidence) and
     ``clock_flag`` (bool).
@@ -255,6 +257,8 @@ def survey(
     -------
     Survey
     """
+    if not strength_ratio > 1:
+        raise ValueError(f"strength_ratio must be above 1, got {strength_ratio}")
     layout = Layout.from_frame(sensors)
     sensor = layout.index_of(detections["sensor_id"].to_numpy(dtype=object))
     t_on = detections["t_on"].to_numpy(dtype=float)
@@ -274,12 +278,15 @@ def survey(
     flag[judged & (count == 0)] = "silent"
     flag[judged & (count > high * reference)] = "high"
 
-    if not strength_ratio > 1:
-        raise ValueError(f"strength_ratio must be above 1, got {strength_ratio}")
     median_nT, n_strength = _median_strength(layout, sensor, detections["strength_nT"])
-    ratio = median_nT / _neighbour_median(layout, median_nT, neighbours)
+    strength_judged = n_strength >= min_expected
+    # Only judged sensors make the reference: a median of a few readings is noise.
+    reference_nT = _neighbour_median(
+        layout, np.where(strength_judged, median_nT, np.nan), neighbours
+    )
+    ratio = median_nT / reference_nT
     strength_flag = np.full(layout.n_sensors, "", dtype=object)
-    strength_judged = (n_strength >= min_expected) & np.isfinite(ratio)
+    strength_judged &= np.isfinite(ratio)
     strength_flag[strength_judged & (ratio < 1.0 / strength_ratio)] = "weak"
     strength_flag[strength_judged & (ratio > strength_ratio)] = "strong"
 

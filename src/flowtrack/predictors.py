@@ -305,7 +305,9 @@ class TrackPredictor:
         Rejected (ad hoc runs with the sensor gains, not kept; ``bench_accuracy``'s
         ``stopgo``, IDF1 0.8557 on seeds 1–3 and 0.9062 on seeds 4–7 as it is): the mean of
         the track's last 2, 4 or 8 log strengths on the target's line, its variance reduced
-        accordingly, scored 0.8501, 0.8579 and 0.8515 (4: 0.9065 on seeds 4–7); for a hop to
+        accordingly, scored 0.8501, 0.8579 and 0.8515 (4: 0.9065 on seeds 4–7, within the
+        seeds' spread: seed 3 lost 0.005, and 2 and 8 lost, so not worth a rerun of every
+        benchmark); for a hop to
         the other line of the source's cross-section, the source's own occupancy (the same
         passage seen twice) without the speed-change variance, 0.8572 and 0.9021.
         """

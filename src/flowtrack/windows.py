@@ -128,9 +128,12 @@ detections decided within the satellites' reach — equals the worker's at the s
 time; from there on every later window's input, hence its decision, is the same, and the
 worker's labels are taken over with their identities mapped. Every sweep is run so; the
 worker inherits the sweep's track predictor with the problem. The result is identical to the
-sequential run's (tested). Where the worker fails (a fork refused, the worker killed for
-memory), a ``RuntimeWarning`` says so and this process solves its half: two jobs do not fail
-where one would not (tested). ``flowtrack solve`` runs two jobs where :func:`available_jobs`
+sequential run's (tested). Where the worker fails (a fork refused, the worker killed or
+raising), a ``RuntimeWarning`` says so, this process solves its half and the later sweeps
+run in one process (tested). That covers a worker's failure, not everything two processes
+risk: they need about twice the memory (summed peaks 1.8 GiB on the benchmark hour against
+0.94 GiB), the out-of-memory killer may end this process instead, and a worker that hangs
+is waited for. ``flowtrack solve`` runs two jobs where :func:`available_jobs`
 finds two CPUs; on the benchmark hour they take 0.6–0.7 of one job's time
 (``benchmarks/README.md``).
 """
@@ -629,8 +632,9 @@ def _speculate(first: int):
     return state.labels, state.satellite, state.when, state.next_id, snapshots, records
 
 
-def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict]]:
-    """Decide every window of the grid; returns the final state and the window records.
+def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict], int]:
+    """Decide every window of the grid; returns the final state, the window records and the
+    jobs the next sweep should use (1 once a worker has failed).
 
     With two jobs a forked worker solves the second half of the grid speculatively while
     this process solves the first; the second half is then repaired in order until its open
@@ -641,7 +645,7 @@ def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict]]:
     total = len(p.grid)
     state = _initial_state(p, 0)
     if n_jobs == 1 or total < 4 or "fork" not in mp.get_all_start_methods():
-        return state, _run_windows(p, state, range(total), progress)
+        return state, _run_windows(p, state, range(total), progress), n_jobs
     # The repair runs while the worker still finishes: give this process a little more.
     half = min(total // 2 + 2, total - 1)
     _SHARED["problem"] = p
@@ -665,12 +669,13 @@ def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict]]:
         _SHARED.clear()
     if speculated is None:
         warnings.warn(
-            f"the second process solving windows failed ({failure!r}); this one solves its windows",
+            f"the second process solving windows failed ({failure!r}); this one solves its "
+            "windows, and the next sweeps run in one process",
             RuntimeWarning,
             stacklevel=2,
         )
         records += _run_windows(p, state, range(half, total), progress)
-        return state, records
+        return state, records, 1
     labels, satellite, when, next_id, snapshots, spec = speculated
     for k in range(half, total):
         records.append(_solve_window(p, state, k))
@@ -684,7 +689,7 @@ def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict]]:
             break
     if progress is not None:
         progress(total, total)
-    return state, records
+    return state, records, n_jobs
 
 
 def _splice(state: _State, ours, labels, satellite, when, k: int, their_next, their_end) -> bool:
@@ -870,6 +875,7 @@ class WindowedFlowTracker:
         raw = detection_features(detections, layout, model.effective_length_m)
         raw = raw.reset_index(drop=True)
         settings = (model, self.solver, int(self.max_skip))
+        self._jobs = int(self.n_jobs)  # down to 1 for the later sweeps once a worker fails
         grid = (self.window_s, self.overlap_s, self.origin_s)
         featured = time.perf_counter()
         chain = None
@@ -939,7 +945,7 @@ class WindowedFlowTracker:
         (``predictor_s``: the time taken to build ``p``'s predictor, s)."""
         start = time.perf_counter()
         progress = _share(self.progress, sum(map(len, sweeps)), n_sweeps - len(sweeps))
-        state, records = _run(p, int(self.n_jobs), progress)
+        state, records, self._jobs = _run(p, self._jobs, progress)
         sweeps.append(records)
         solved = pd.DataFrame(records)
         summary.append(
