@@ -11,10 +11,11 @@ of ``--jobs 2`` is counted: the peak of this process plus the worker's):
   CPU time (every thread, and the worker of ``--jobs 2``), and, after the timing, IDF1 and
   track accuracy against the case's truth (detection level);
   the defaults, one clock offset per sensor (``one-offset``), one pass without calibration
-  (``one-pass``), the defaults without tail exchanges (``no-exchanges``) and without
-  following the vehicle ahead (``no-follow``) and without the sensors' strength gains
-  (``no-gains``), the clock sweep and one more (``two-sweeps``, like the defaults with
-  every ``--jobs``), or those of ``--variants``; and the KM
+  (``one-pass``, ``flowtrack solve --sweeps 1``), the defaults without tail exchanges
+  (``no-exchanges``) and without following the vehicle ahead (``no-follow``) and without
+  the sensors' strength gains (``no-gains``), the clock sweep and one more
+  (``two-sweeps``); the defaults, ``two-sweeps`` and ``one-pass`` with every ``--jobs``,
+  the others with one; or those of ``--variants``; and the KM
   baseline (``solve.tracker("km")``) end to end on the same case.
   ``--big`` adds a 4,600 s case of about 1.0 M detections.
 - ``scaling``: the first T seconds of the big case, T chosen for 1e3 … 1e6 detections;
@@ -149,7 +150,7 @@ VARIANTS = {
 """``WindowedFlowTracker`` settings of the ``hour`` variants; a ``model`` dict is the
 :class:`LinkModel` defaults with those values."""
 
-EVERY_JOBS = ("default", "two-sweeps")
+EVERY_JOBS = ("default", "two-sweeps", "one-pass")
 """The variants run with every ``--jobs``; the others with one job."""
 
 
