@@ -475,7 +475,7 @@ def test_cli_clock_memory_reaches_the_tracker():
 def test_cli_jobs_default_to_the_available_ones(monkeypatch, cpus):
     from flowtrack import cli
 
-    monkeypatch.setattr(cli, "available_jobs", lambda: cpus)
+    monkeypatch.setattr(cli, "available_jobs", lambda n_detections: cpus)
     args = ["solve", "d.csv", "--layout", "s.csv", "-o", "o"]
     assert cli._solve_options(cli.build_parser().parse_args(args))["n_jobs"] == cpus
     given = cli.build_parser().parse_args([*args, "--jobs", "1"])
@@ -498,8 +498,42 @@ def test_available_jobs_follows_the_cpus(monkeypatch):
     monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["spawn"])
     assert available_jobs() == 1
     monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["fork", "spawn"])
+    monkeypatch.setattr(windows, "memory_available", lambda: 2.0**30)  # 1 GiB free
+    assert available_jobs(100_000) == 2
+    assert available_jobs(1_000_000) == 1  # a second job would not fit
     monkeypatch.setattr(windows.sys, "platform", "darwin")  # fork there may crash
     assert available_jobs() == 1
+
+
+@pytest.mark.parametrize(
+    "files, expected",
+    [
+        ({"/proc/meminfo": "MemTotal: 8000 kB\nMemAvailable: 4000 kB\n"}, 4000 * 1024.0),
+        (  # a container's limit leaves less than the host has free
+            {
+                "/proc/meminfo": "MemAvailable: 4000 kB\n",
+                "/sys/fs/cgroup/memory.max": "3000000\n",
+                "/sys/fs/cgroup/memory.current": "1000000\n",
+            },
+            2000000.0,
+        ),
+        ({"/sys/fs/cgroup/memory.max": "max\n", "/sys/fs/cgroup/memory.current": "5\n"}, np.inf),
+        ({}, np.inf),
+    ],
+)
+def test_memory_available_reads_meminfo_and_the_cgroup_limit(monkeypatch, files, expected):
+    import builtins
+    import io as stdio
+
+    from flowtrack import windows
+
+    def fake_open(path, *args, **kwargs):
+        if path in files:
+            return stdio.StringIO(files[path])
+        raise FileNotFoundError(path)
+
+    monkeypatch.setattr(builtins, "open", fake_open)
+    assert windows.memory_available() == expected
 
 
 def test_sweeps_option_sets_the_sweeps_run(scene):

@@ -146,8 +146,9 @@ def _cmd_simulate(args) -> int:
     return EXIT_OK
 
 
-def _solve_options(args) -> dict:
-    """The chosen method's estimator parameters from the command line."""
+def _solve_options(args, n_detections: int = 0) -> dict:
+    """The chosen method's estimator parameters from the command line (``n_detections``:
+    the input's size, for the default ``--jobs``)."""
     from flowtrack import units
     from flowtrack.costs import LinkModel
 
@@ -203,7 +204,7 @@ def _solve_options(args) -> dict:
         "window_s": window,
         "overlap_s": overlap,
         "solver": args.solver,
-        "n_jobs": args.jobs or available_jobs(),
+        "n_jobs": args.jobs or available_jobs(n_detections),
         **({} if args.sweeps is None else {"n_passes": args.sweeps}),
         **({"calibrate_clocks": False} if args.sweeps == 1 else {}),
         **({} if args.clock_memory is None else {"clock_memory": args.clock_memory or None}),
@@ -241,7 +242,7 @@ def _cmd_solve(args) -> int:
 
     sensors = io.read_sensors(args.layout)
     detections = io.read_detections(args.detections, sensors)
-    options = _solve_options(args)
+    options = _solve_options(args, len(detections))
     out = _writable_dir(args.output)
     bar = _WindowBar() if args.method == "flow" else None
     if bar is not None:
@@ -453,7 +454,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         choices=[1, 2],
         help="flow: processes solving windows at once; the result is the same (default 2 "
-        "on Linux where this process may use two CPUs or more, else 1)",
+        "on Linux where this process may use two CPUs or more and about 2.5 KiB of memory "
+        "per detection is available, else 1)",
     )
     p.add_argument(
         "--sweeps",

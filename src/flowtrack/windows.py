@@ -140,6 +140,7 @@ finds two CPUs; on the benchmark hour they take 0.6–0.7 of one job's time
 
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
 import os
 import sys
@@ -167,9 +168,19 @@ OVERLAP_S = 20.0
 """Default overlap of consecutive windows, s (half of it is look-ahead after the commit)."""
 
 
-def available_jobs() -> int:
+TWO_JOBS_BYTES_PER_DETECTION = 2560
+"""Memory (bytes per detection) that :func:`available_jobs` asks to be free for two jobs,
+once the detections are read: the benchmark hour's 792,735 peaked at 943–951 MiB with one
+job and 1,789–1,873 MiB summed over the two processes with two (``bench_windows.json``),
+so a second job adds about 1.1 KiB a detection, and this process grows by about as much
+after reading; 2.5 KiB leaves some margin. A GUESS beyond that hour."""
+
+
+def available_jobs(n_detections: int = 0) -> int:
     """Processes :class:`WindowedFlowTracker` can usefully run here (its ``n_jobs``): 2 on
-    Linux where this process may run on two CPUs or more, else 1.
+    Linux where this process may run on two CPUs or more and, for ``n_detections``
+    detections, the memory available (:func:`memory_available`) holds
+    :data:`TWO_JOBS_BYTES_PER_DETECTION` each; else 1.
 
     The CLI's default; the estimator's own stays 1, as a library call may already run
     beside other work. The result does not depend on it. Linux only: the worker is forked,
@@ -179,7 +190,34 @@ def available_jobs() -> int:
     """
     if not sys.platform.startswith("linux") or "fork" not in mp.get_all_start_methods():
         return 1
-    return 2 if len(os.sched_getaffinity(0)) >= 2 else 1
+    if len(os.sched_getaffinity(0)) < 2:
+        return 1
+    return 2 if memory_available() >= TWO_JOBS_BYTES_PER_DETECTION * n_detections else 1
+
+
+def memory_available() -> float:
+    """Bytes the system can still give without swapping: ``MemAvailable`` of
+    ``/proc/meminfo``, or less if a cgroup v2 limit (a container's ``--memory``) leaves less;
+    ``inf`` where neither can be read."""
+    available = math.inf
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    available = float(line.split()[1]) * 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        with (
+            open("/sys/fs/cgroup/memory.max") as limit,
+            open("/sys/fs/cgroup/memory.current") as used,
+        ):
+            cap = limit.read().strip()
+            if cap != "max":
+                available = min(available, float(cap) - float(used.read()))
+    except (OSError, ValueError):
+        pass
+    return available
 
 
 def window_grid(
