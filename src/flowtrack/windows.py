@@ -133,8 +133,8 @@ raising), a ``RuntimeWarning`` says so, this process solves its half and the lat
 run in one process (tested). That covers a worker's failure, not everything two processes
 risk: they need about twice the memory (summed peaks 1.8 GiB on the benchmark hour against
 0.94 GiB), the out-of-memory killer may end this process instead, and a worker that hangs
-is waited for. ``flowtrack solve`` runs two jobs where :func:`available_jobs`
-finds two CPUs; on the benchmark hour they take 0.6–0.7 of one job's time
+is waited for. ``flowtrack solve`` runs two jobs where :func:`available_jobs` finds two
+CPUs and the memory for them; on the benchmark hour they take 0.6–0.7 of one job's time
 (``benchmarks/README.md``).
 """
 
