@@ -170,10 +170,12 @@ OVERLAP_S = 20.0
 
 TWO_JOBS_BYTES_PER_DETECTION = 2560
 """Memory (bytes per detection) that :func:`available_jobs` asks to be free for two jobs,
-once the detections are read: the benchmark hour's 792,735 peaked at 943–951 MiB with one
-job and 1,789–1,873 MiB summed over the two processes with two (``bench_windows.json``),
-so a second job adds about 1.1 KiB a detection, and this process grows by about as much
-after reading; 2.5 KiB leaves some margin. A GUESS beyond that hour."""
+once the detections are read. On the benchmark hour's 792,735 detections this process held
+333 MiB after reading them and peaked at 938 MiB with one job, 0.8 KiB a detection more
+(``benchmarks/README.md``, "Two sweeps, two jobs", has the command); the two processes'
+peaks summed to 1,789–1,873 MiB against 943–951 MiB (``bench_windows.json``), so a second
+job adds 1.1–1.2 KiB a detection. 1.9–2.0 KiB in all; 2.5 KiB leaves a quarter as margin.
+A GUESS beyond that hour."""
 
 
 def available_jobs(n_detections: int = 0) -> int:
