@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
@@ -242,20 +243,39 @@ def test_progress_never_steps_back(scene):
     assert np.all(np.diff(done) > 0) and done[-1] == total[-1] == 11
 
 
+def test_windows_look_a_whole_window_ahead_only_behind_a_queue():
+    # Three carried heads: one that can still go on, at 12 m/s, one in a queue (3 m/s) that
+    # can still go on, and one in a queue too old to reach anything open.
+    p = SimpleNamespace(
+        t=np.array([95.0, 90.0, 10.0]),
+        reach_s=np.array([5.0, 50.0, 50.0]),
+        speed=np.array([12.0, 3.0, 0.5]),
+        stride_s=40.0,
+        window_s=60.0,
+    )
+    end, commit = 140.0, 130.0
+    state = SimpleNamespace(heads=np.array([0, 2]))
+    assert windows._window_end(p, state, end, commit) == end
+    state.heads = np.array([0, 1, 2])
+    assert windows._window_end(p, state, end, commit) == commit + 60.0
+    p.speed[1] = windows.QUEUE_SPEED_MPS
+    assert windows._window_end(p, state, end, commit) == end
+
+
 @pytest.mark.parametrize(
     "n_passes, follow_speed_mps, shift, to_global",
-    [(1, 0.0, 0.005, 0.005), (3, 0.0, 0.005, 0.01), (3, FOLLOW_SPEED_MPS, 0.01, 0.01)],
+    [(1, 0.0, 0.005, 0.005), (3, 0.0, 0.005, 0.01), (3, FOLLOW_SPEED_MPS, 0.005, 0.01)],
 )
 def test_grid_shift_changes_few_assignments_on_stopgo(
     stopgo, n_passes, follow_speed_mps, shift, to_global
 ):
-    # The issue's 0.5 %, with one sweep (0.32 % here; 0.24 % from one window over
-    # everything) and with three without following (0.32 %; 0.37 %; 1.10 % and 1.11 % when
-    # the passes ran inside each window, re-costed from the window's own tracks). The
-    # default, with followers predicted from their leaders' tracks, moves 0.67 % and 0.57 %,
-    # held to 1 % here: a track that differs changes its followers' predictions (1.18 % and
-    # 0.82 % before the sensor gains were calibrated). Without following this seed is the
-    # one of five that meets 0.5 %, with it none is (benchmarks/bench_windows.py --only
+    # The issue's 0.5 %: with one sweep 0.30 % here (0.24 % from one window over
+    # everything), with three without following 0.28 % (0.35 %; 1.10 % and 1.11 % when the
+    # passes ran inside each window, re-costed from the window's own tracks), and the
+    # default, with followers predicted from their leaders' tracks, 0.44 % (0.49 %). Before
+    # windows in queues looked a whole window ahead (windows.QUEUE_SPEED_MPS) the default
+    # moved 0.67 % (0.57 %), and 0.32 % (0.37 %) without following. Other seeds move more
+    # with following: two of five over 0.5 % (benchmarks/bench_windows.py --only
     # shift-small).
     sensors, detections, _ = stopgo
     t = detections["t_on"].to_numpy()

@@ -73,10 +73,10 @@ stays open until the one before it in its chain is committed. A satellite is com
 with its track's identity.
 
 Look-ahead. Stopped vehicles leave no detections, and which of a queue's vehicles restarts
-first decides the links of the whole queue: a window's end is moved later than the grid's,
-up to ``c_k + window_s``, to cover the 99th percentile of how long its carried tracks in
-queues (last seen slower than 10 m/s) have been silent (:data:`LOOKAHEAD_QUANTILE`). In free
-flow the grid's end stands.
+first decides the links of the whole queue: where a carried track waits in a queue (the
+local speed at its head below :data:`QUEUE_SPEED_MPS`), the window ends a whole window
+length after its commit time, ``c_k + window_s``, not the grid's ``c_k + overlap_s / 2``.
+Elsewhere the grid's end stands.
 
 Carry. Every committed track is carried forward by its *head*, its last committed chain
 detection: the next window's graph holds the heads and the detections not committed yet,
@@ -105,20 +105,23 @@ label for label (tested). The speed prior (:func:`flowtrack.features.local_speed
 once over all the data, so a detection's links are priced alike in every window and on
 every grid. How much moving the grid changes is measured by
 ``benchmarks/bench_windows.py`` (the 10 min ``stopgo`` case) and held by
-``tests/test_windows.py`` (a 5 min one): the issue's 0.5 % with one sweep and with three
-without following. The sweeps do not converge: on the test's case 19 % and then 15.5 % of
+``tests/test_windows.py`` (a 5 min one): the issue's 0.5 %, with one sweep and with three,
+following or not. The sweeps do not converge: on the test's case 19 % and then 16 % of
 the detections change track from one sweep to the next (16 % and 12 % without following;
 ``sweeps_``; the command is in the README), so a fourth sweep changes the result again;
-on ``stopgo`` it gains a little (IDF1 0.8577 against 0.8557, 0.9119 against 0.9062 on seeds
+on ``stopgo`` it gains a little (IDF1 0.8624 against 0.8581, 0.9125 against 0.9056 on seeds
 4–7; 0.9960 / 0.9959 against 0.9964 / 0.9953 on ``free`` / ``dense``, variant ``flow-4pass``
 in ``bench_accuracy_passes.json`` and ``bench_accuracy_heldout_4pass.json``). Predicting
 slow vehicles from their leaders' tracks (``LinkModel.follow_speed_mps``, on by default)
 ties a queue's tracks together, so a track that differs between two grids changes its
-followers' costs in the next sweep: the 10-min case's shift is 0.45 % with it and 0.33 % without
-(``bench_windows.json``, ``bench_windows_shift_no_follow.json``), the test's case's 0.67 %
-against 0.32 %, over the 0.5 %. Small cases move more in general: the test's 5-min case
-with four other simulator seeds moves 0.95–1.85 % without following, 0.78–2.06 % with it
-(``bench_windows_shift_small.json``).
+followers' costs in the next sweep: the test's case's shift is 0.44 % with it and 0.28 %
+without, the 10-min case's 0.32 % and 0.35 % (``bench_windows_shift.json``,
+``bench_windows_shift_no_follow.json``). Small cases move more in general: the test's 5-min
+case with four other simulator seeds moves 0.25–0.47 % without following, 0.43–0.99 % with
+it (``bench_windows_shift.json``). Before windows behind a queue looked a whole window ahead
+(:func:`_window_end`) these were 0.45 % and 0.33 % on the 10-min case, 0.67 % and 0.32 % on
+the test's, 0.78–2.06 % and 0.32–1.85 % on the five seeds (``bench_windows.json``,
+``bench_windows_shift_small.json``).
 
 Parallel windows. With ``n_jobs = 2`` a forked worker solves the second half of the grid
 speculatively, starting with nothing carried, while this process solves the first half. The
@@ -159,7 +162,7 @@ from flowtrack.features import detection_features, local_speed
 from flowtrack.flow import Context, Rows, solve_passes, track_changes
 from flowtrack.graph import sensor_pairs
 from flowtrack.layout import Layout
-from flowtrack.predictors import STEADY_SPEED_MPS, TrackPredictor
+from flowtrack.predictors import TrackPredictor
 
 WINDOW_S = 60.0
 """Default window length, s."""
@@ -419,8 +422,9 @@ class _State:
         return np.where(self.satellite, -1, self.labels)
 
 
-LOOKAHEAD_QUANTILE = 0.99
-"""Quantile of the queued carried tracks' silences a window looks ahead of its commit time."""
+QUEUE_SPEED_MPS = 5.0
+"""Local speed (m/s) below which a carried track's head is in a queue, and its window looks a
+whole window length past its commit time (:func:`_window_end`)."""
 
 HISTORY = 8
 """Committed chain detections of a carried track from which a window predicts its state: enough
@@ -562,18 +566,23 @@ def _solve_window(p: _Problem, state: _State, k: int) -> dict:
 
 
 def _window_end(p: _Problem, state: _State, end: float, commit: float) -> float:
-    """The window's end: the grid's, later where vehicles wait. Stopped vehicles leave no
-    detections, and which of them restarts first decides the links of a whole queue: the
-    look-ahead after the commit time is stretched to the :data:`LOOKAHEAD_QUANTILE` of how
-    long the carried tracks in queues (that can still go on, last seen below
-    :data:`flowtrack.predictors.STEADY_SPEED_MPS`) have been silent, at most ``window_s``."""
+    """The window's end: the grid's ``end``, or ``commit + window_s`` where a carried track
+    that can still go on was last seen in a queue (:data:`QUEUE_SPEED_MPS`).
+
+    Stopped vehicles leave no detections, and which of a queue's vehicles restarts first
+    decides the links of the whole queue, so a decision there needs the queue's future.
+    In the gains release the look-ahead covered the 99th percentile of how long such tracks
+    (below 10 m/s) had been silent, up to ``window_s``; the whole window moves the result
+    less with the grid (``benchmarks/bench_windows.py``, ``shift`` and ``shift-small``),
+    at about the same IDF1. Not below 10 m/s: on the benchmark hour 64 of the first sweep's
+    89 windows carry one to five heads a little under it (9.8 m/s in the median, most silent
+    for under a second), and looking a window ahead for them took the hour 127 s against 65–93 s
+    (ad hoc runs, one job); none is below 5 m/s."""
     heads = state.heads
     since = commit - p.stride_s
-    heads = heads[(p.t[heads] + p.reach_s[heads] >= since) & (p.speed[heads] < STEADY_SPEED_MPS)]
-    if heads.size == 0:
-        return end
-    silent = np.quantile(since - p.t[heads], LOOKAHEAD_QUANTILE)
-    return float(np.clip(commit + silent, end, commit + p.window_s))
+    live = p.t[heads] + p.reach_s[heads] >= since
+    queued = live & (p.speed[heads] < QUEUE_SPEED_MPS)
+    return max(end, commit + p.window_s) if queued.any() else end
 
 
 def _neighbours(p: _Problem, state: _State, rows, free, hi: int) -> np.ndarray:
