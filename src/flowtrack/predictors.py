@@ -302,8 +302,8 @@ class TrackPredictor:
         Strength: the track's last reading on the target's line where it has one, else the
         source's.
 
-        Rejected (ad hoc runs with the sensor gains, not kept; ``bench_accuracy``'s
-        ``stopgo``, IDF1 0.8557 on seeds 1–3 and 0.9062 on seeds 4–7 as it is): the mean of
+        Rejected (ad hoc runs of the gains release, not kept; ``bench_accuracy``'s
+        ``stopgo``, IDF1 0.8557 on seeds 1–3 and 0.9062 on seeds 4–7 as it was): the mean of
         the track's last 2, 4 or 8 log strengths on the target's line, its variance reduced
         accordingly, scored 0.8501, 0.8579 and 0.8515 (4: 0.9065 on seeds 4–7, within the
         seeds' spread: seed 3 lost 0.005, and 2 and 8 lost, so not worth a rerun of every
@@ -378,7 +378,7 @@ class LeaderPaths:
         0.822 against 0.845 on ``bench_accuracy``'s ``stopgo`` seeds 1–3 (ad hoc, before the
         sensor gains, da3da6c, not kept). The vehicle two ahead moved by ``2δ`` (13 m, near
         the next sensor of a 15 m spacing, so less interpolated across a wait), in place of
-        the leader where it has one, scored 0.8517 against 0.8557 with the gains, the mean
+        the leader where it has one, scored 0.8517 against 0.8557 in the gains release, the mean
         of the two 0.8527 (ad hoc, not kept).
         """
         source, dx = np.asarray(source), np.asarray(dx_m, dtype=float)
