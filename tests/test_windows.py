@@ -244,18 +244,21 @@ def test_progress_never_steps_back(scene):
 
 
 def test_windows_look_a_whole_window_ahead_only_behind_a_queue():
-    # Three carried heads: one that can still go on, at 12 m/s, one in a queue (3 m/s) that
-    # can still go on, and one in a queue too old to reach anything open.
+    # Carried heads: one that can still go on, at 12 m/s; one in a queue (3 m/s) that can
+    # still go on; one in a queue too old to reach anything open; and one in a queue that
+    # reaches only the detections open since the previous commit (90 s), not this one's.
     p = SimpleNamespace(
-        t=np.array([95.0, 90.0, 10.0]),
-        reach_s=np.array([5.0, 50.0, 50.0]),
-        speed=np.array([12.0, 3.0, 0.5]),
+        t=np.array([95.0, 90.0, 10.0, 85.0]),
+        reach_s=np.array([5.0, 50.0, 50.0, 10.0]),
+        speed=np.array([12.0, 3.0, 0.5, 3.0]),
         stride_s=40.0,
         window_s=60.0,
     )
     end, commit = 140.0, 130.0
     state = SimpleNamespace(heads=np.array([0, 2]))
     assert windows._window_end(p, state, end, commit) == end
+    state.heads = np.array([0, 3])
+    assert windows._window_end(p, state, end, commit) == commit + 60.0
     state.heads = np.array([0, 1, 2])
     assert windows._window_end(p, state, end, commit) == commit + 60.0
     p.speed[1] = windows.QUEUE_SPEED_MPS

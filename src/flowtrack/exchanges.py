@@ -30,8 +30,8 @@ cross-sections, 300 m at 15 m spacing). Exchanges are judged only in steady traf
 (``min_speed_mps``): in queues a track's state says little about when its vehicle moves
 on, and judged there, exchanges lowered IDF1 on ``bench_accuracy``'s ``stopgo`` cases in an
 ad hoc run of an earlier release. In the gains release (ad hoc runs, not kept), judged at
-every speed they raised ``stopgo``'s IDF1 from 0.8558 to 0.8639 on seeds 1–3 and from
-0.9063 to 0.9109 on seeds 4–7 (seed 4 lost 0.011), left NGSIM at 15 m and 8 m within
+every speed they raised ``stopgo``'s IDF1 from 0.8557 to 0.8639 on seeds 1–3 and from
+0.9062 to 0.9109 on seeds 4–7 (seed 4 lost 0.011), left NGSIM at 15 m and 8 m within
 0.0022 a case, and raised the grid shift on ``bench_windows``' 10-min case from 0.45 % to
 0.54 %, past the issue's 0.5 %; above 5 m/s they gained nothing. Since windows look a whole
 window ahead behind queues (:func:`flowtrack.windows._window_end`), judged at every speed

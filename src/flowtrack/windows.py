@@ -114,13 +114,14 @@ on ``stopgo`` it gains a little (IDF1 0.8624 against 0.8581, 0.9125 against 0.90
 in ``bench_accuracy_passes.json`` and ``bench_accuracy_heldout_4pass.json``). Predicting
 slow vehicles from their leaders' tracks (``LinkModel.follow_speed_mps``, on by default)
 ties a queue's tracks together, so a track that differs between two grids changes its
-followers' costs in the next sweep: the test's case's shift is 0.44 % with it and 0.28 %
+followers' costs in the next sweep (though on the 10-min case it now moves less): the test's
+case's shift is 0.44 % with it and 0.28 %
 without, the 10-min case's 0.32 % and 0.35 % (``bench_windows_shift.json``,
 ``bench_windows_shift_no_follow.json``). Small cases move more in general: the test's 5-min
 case with four other simulator seeds moves 0.25–0.47 % without following, 0.43–0.99 % with
 it (``bench_windows_shift.json``). Before windows behind a queue looked a whole window ahead
 (:func:`_window_end`) these were 0.45 % and 0.33 % on the 10-min case, 0.67 % and 0.32 % on
-the test's, 0.78–2.06 % and 0.32–1.85 % on the five seeds (``bench_windows.json``,
+the test's, 0.67–2.06 % and 0.32–1.85 % on the five seeds (``bench_windows.json``,
 ``bench_windows_shift_small.json``).
 
 Parallel windows. With ``n_jobs = 2`` a forked worker solves the second half of the grid
@@ -168,7 +169,8 @@ WINDOW_S = 60.0
 """Default window length, s."""
 
 OVERLAP_S = 20.0
-"""Default overlap of consecutive windows, s (half of it is look-ahead after the commit)."""
+"""Default overlap of consecutive windows, s (half of it is look-ahead after the commit;
+behind a queue a window looks a whole window ahead, :func:`_window_end`)."""
 
 
 TWO_JOBS_BYTES_PER_DETECTION = 2560
