@@ -584,7 +584,7 @@ def _window_end(p: _Problem, state: _State, end: float, commit: float) -> float:
     since = commit - p.stride_s
     live = p.t[heads] + p.reach_s[heads] >= since
     queued = live & (p.speed[heads] < QUEUE_SPEED_MPS)
-    return max(end, commit + p.window_s) if queued.any() else end
+    return commit + p.window_s if queued.any() else end
 
 
 def _neighbours(p: _Problem, state: _State, rows, free, hi: int) -> np.ndarray:
