@@ -304,9 +304,9 @@ SMALL_SEEDS = (1, 2, 3, 4, 5)
 """Simulator seeds of the ``shift-small`` case (``tests/test_windows.py`` uses 3)."""
 
 
-def small_shifts(seed: int) -> list[dict]:
+def small_shifts(seed: int, p_break: float | None = None) -> list[dict]:
     """The grid shift (default sweeps) on the test's small ``stopgo`` case of ``seed``,
-    following off and on."""
+    following off and on; ``p_break`` another break prior than the flow's."""
     from flowtrack.costs import FOLLOW_SPEED_MPS, LinkModel
     from flowtrack.simulate import simulate
     from flowtrack.windows import assignment_changes
@@ -317,12 +317,20 @@ def small_shifts(seed: int) -> list[dict]:
     rows = []
     for follow in (0.0, FOLLOW_SPEED_MPS):
         model = LinkModel(follow_speed_mps=follow)
+        if p_break is not None:
+            model = replace(model, p_break=p_break)
         base, shifted = two_grids(detections, sensors, model=model)
         changed = assignment_changes(
             base.labels_, shifted.labels_, t, base.satellite_, shifted.satellite_
         )
         rows.append(
-            {"seed": seed, "detections": len(t), "follow_speed_mps": follow, "shift": changed}
+            {
+                "seed": seed,
+                "detections": len(t),
+                "p_break": model.p_break,
+                "follow_speed_mps": follow,
+                "shift": changed,
+            }
         )
         print(
             f"small stopgo seed {seed} ({len(t)} det), follow {follow:g} m/s: "
@@ -348,7 +356,9 @@ def main(argv=None) -> int:
     parser.add_argument("--big", action="store_true", help="also the 1.0 M-detection case")
     parser.add_argument("--repeat", type=int, default=2, help="end-to-end runs per setting")
     parser.add_argument(
-        "--p-break", type=float, help="the grid shift with this break prior (LinkModel.p_break)"
+        "--p-break",
+        type=float,
+        help="shift and shift-small with this break prior (LinkModel.p_break)",
     )
     parser.add_argument(
         "--follow-speed",
@@ -458,7 +468,9 @@ def main(argv=None) -> int:
             )
         payload["shift"] = rows
     if "shift-small" in args.only:
-        payload["shift_small"] = [row for seed in SMALL_SEEDS for row in small_shifts(seed)]
+        payload["shift_small"] = [
+            row for seed in SMALL_SEEDS for row in small_shifts(seed, args.p_break)
+        ]
     write_json(args.output, payload)
     print(f"wrote {args.output}")
     return 0

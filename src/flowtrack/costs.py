@@ -155,8 +155,8 @@ class LinkModel:
         (:func:`flowtrack.windows._window_end`); since, 0.35 % against 0.32 % and 0.18 %
         against 0.08 % (``bench_windows_shift_break.json`` against
         ``bench_windows_shift.json``), but ``tests/test_windows.py``'s case then moves 0.64 %
-        against 0.44 %, past the 0.5 % it holds (ad hoc; with one sweep 0.54 % at commit
-        0dc874e). The KM baseline prices breaks at its own best,
+        against 0.44 %, past the 0.5 % it holds (``bench_windows_shift_small_break.json``;
+        with one sweep 0.54 % at commit 0dc874e). The KM baseline prices breaks at its own best,
         :data:`flowtrack.km.KM_P_BREAK`.
     p_split : float
         Probability that a detection is followed at the same sensor by a second event of the

@@ -115,14 +115,13 @@ in ``bench_accuracy_passes.json`` and ``bench_accuracy_heldout_4pass.json``). Pr
 slow vehicles from their leaders' tracks (``LinkModel.follow_speed_mps``, on by default)
 ties a queue's tracks together, so a track that differs between two grids changes its
 followers' costs in the next sweep (though on the 10-min case it now moves less): the test's
-case's shift is 0.44 % with it and 0.28 %
-without, the 10-min case's 0.32 % and 0.35 % (``bench_windows_shift.json``,
-``bench_windows_shift_no_follow.json``). Small cases move more in general: the test's 5-min
-case with four other simulator seeds moves 0.25–0.47 % without following, 0.43–0.99 % with
-it (``bench_windows_shift.json``). Before windows behind a queue looked a whole window ahead
-(:func:`_window_end`) these were 0.45 % and 0.33 % on the 10-min case, 0.67 % and 0.32 % on
-the test's, 0.67–2.06 % and 0.32–1.85 % on the five seeds (``bench_windows.json``,
-``bench_windows_shift_small.json``).
+case's shift is 0.44 % with it and 0.28 % without, the 10-min case's 0.32 % and 0.35 %
+(``bench_windows_shift.json``, ``bench_windows_shift_no_follow.json``). Small cases move
+more in general: the test's 5-min case with four other simulator seeds moves 0.25–0.47 %
+without following, 0.43–0.99 % with it (``bench_windows_shift.json``). Before windows behind
+a queue looked a whole window ahead (:func:`_window_end`) these were 0.45 % and 0.33 % on
+the 10-min case, 0.67 % and 0.32 % on the test's, 0.67–2.06 % and 0.32–1.85 % on the five
+seeds (``bench_windows.json``, ``bench_windows_shift_small.json``).
 
 Parallel windows. With ``n_jobs = 2`` a forked worker solves the second half of the grid
 speculatively, starting with nothing carried, while this process solves the first half. The
