@@ -13,7 +13,8 @@ of ``--jobs 2`` is counted: the peak of this process plus the worker's):
   the defaults, one clock offset per sensor (``one-offset``), one pass without calibration
   (``one-pass``, ``flowtrack solve --sweeps 1``), the defaults without tail exchanges
   (``no-exchanges``) and without following the vehicle ahead (``no-follow``) and without
-  the sensors' strength gains (``no-gains``), the clock sweep and one more
+  the sensors' strength gains (``no-gains``), without favouring the previous sweep's links
+  (``no-keep``), the clock sweep and one more
   (``two-sweeps``); the defaults, ``two-sweeps`` and ``one-pass`` with every ``--jobs``,
   the others with one; or those of ``--variants``; and the KM
   baseline (``solve.tracker("km")``) end to end on the same case.
@@ -25,8 +26,9 @@ of ``--jobs 2`` is counted: the peak of this process plus the worker's):
   between the two grids and against one window over everything.
 - ``shift-small`` (only when asked for): the same on the small case of
   ``tests/test_windows.py`` (5 min of ``stopgo`` on 400 m) for simulator seeds 1–5 (the
-  test's is 3), following off and at ``costs.FOLLOW_SPEED_MPS`` (the default); simulated in
-  memory.
+  test's is 3; ``--seeds``), following off and at ``costs.FOLLOW_SPEED_MPS`` (the default);
+  simulated in memory. ``--p-break`` and ``--keep-nats`` set those :class:`LinkModel` fields
+  for both shifts, ``--follow-speed`` for ``shift``.
 
 Cases are simulated into ``--data`` (default /tmp/flowtrack-windows) when absent, never into
 the repository. Prints tables and writes ``benchmarks/results/bench_windows.json``.
@@ -144,6 +146,8 @@ VARIANTS = {
     "no-follow": {"model": {"follow_speed_mps": 0.0}},
     # No strength gains calibrated (flowtrack solve --no-gains).
     "no-gains": {"calibrate_gains": False},
+    # Sweeps that do not favour the previous sweep's links (LinkModel.keep_nats 0).
+    "no-keep": {"model": {"keep_nats": 0.0}},
     # The clock sweep and one sweep costed from its tracks (flowtrack solve --sweeps 2).
     "two-sweeps": {"n_passes": 2},
 }
@@ -252,12 +256,9 @@ def two_grids(detections, sensors, **settings):
     return base, shifted
 
 
-def run_shift(
-    folder: str, n_passes: int, p_break: float | None = None, follow_speed: float | None = None
-) -> dict:
-    """Two grids half a window apart, and one window over everything; ``p_break`` another
-    break prior than the flow's (``LinkModel.p_break``), ``follow_speed`` another
-    ``LinkModel.follow_speed_mps``."""
+def run_shift(folder: str, n_passes: int, overrides: dict) -> dict:
+    """Two grids half a window apart, and one window over everything, with the
+    :class:`LinkModel` defaults but for ``overrides`` (field: value)."""
     from flowtrack import io
     from flowtrack.costs import LinkModel
     from flowtrack.windows import WindowedFlowTracker, assignment_changes
@@ -265,11 +266,7 @@ def run_shift(
     sensors = io.read_sensors(Path(folder) / "sensors.csv")
     detections = io.read_detections(Path(folder) / "detections.csv", sensors)
     t = detections["t_on"].to_numpy()
-    model = LinkModel()
-    if p_break is not None:
-        model = replace(model, p_break=p_break)
-    if follow_speed is not None:
-        model = replace(model, follow_speed_mps=follow_speed)
+    model = replace(LinkModel(), **overrides)
     base, shifted = two_grids(detections, sensors, model=model, n_passes=n_passes)
     whole = WindowedFlowTracker(model=model, n_passes=n_passes, window_s=1e7)
     whole.fit(detections, sensors)
@@ -282,6 +279,7 @@ def run_shift(
         "n_passes": n_passes,
         "p_break": model.p_break,
         "follow_speed_mps": model.follow_speed_mps,
+        "keep_nats": model.keep_nats,
         "detections": len(detections),
         "windows": len(base.windows_),
         "shift_changed": changed(base, shifted),
@@ -304,9 +302,9 @@ SMALL_SEEDS = (1, 2, 3, 4, 5)
 """Simulator seeds of the ``shift-small`` case (``tests/test_windows.py`` uses 3)."""
 
 
-def small_shifts(seed: int, p_break: float | None = None) -> list[dict]:
+def small_shifts(seed: int, overrides: dict) -> list[dict]:
     """The grid shift (default sweeps) on the test's small ``stopgo`` case of ``seed``,
-    following off and on; ``p_break`` another break prior than the flow's."""
+    following off and on, with the :class:`LinkModel` defaults but for ``overrides``."""
     from flowtrack.costs import FOLLOW_SPEED_MPS, LinkModel
     from flowtrack.simulate import simulate
     from flowtrack.windows import assignment_changes
@@ -316,9 +314,7 @@ def small_shifts(seed: int, p_break: float | None = None) -> list[dict]:
     t = detections["t_on"].to_numpy()
     rows = []
     for follow in (0.0, FOLLOW_SPEED_MPS):
-        model = LinkModel(follow_speed_mps=follow)
-        if p_break is not None:
-            model = replace(model, p_break=p_break)
+        model = replace(LinkModel(), **{**overrides, "follow_speed_mps": follow})
         base, shifted = two_grids(detections, sensors, model=model)
         changed = assignment_changes(
             base.labels_, shifted.labels_, t, base.satellite_, shifted.satellite_
@@ -328,6 +324,7 @@ def small_shifts(seed: int, p_break: float | None = None) -> list[dict]:
                 "seed": seed,
                 "detections": len(t),
                 "p_break": model.p_break,
+                "keep_nats": model.keep_nats,
                 "follow_speed_mps": follow,
                 "shift": changed,
             }
@@ -365,6 +362,18 @@ def main(argv=None) -> int:
         type=float,
         help="the grid shift with this LinkModel.follow_speed_mps (m/s; following its leader)",
     )
+    parser.add_argument(
+        "--keep-nats",
+        type=float,
+        help="shift and shift-small with this LinkModel.keep_nats (nats; 0: sweeps keep nothing)",
+    )
+    parser.add_argument(
+        "--seeds",
+        type=int,
+        nargs="*",
+        default=list(SMALL_SEEDS),
+        help=f"shift-small: the simulator seeds (default {' '.join(map(str, SMALL_SEEDS))})",
+    )
     parser.add_argument("--one", nargs="+", help=argparse.SUPPRESS)
     parser.add_argument("-o", "--output", type=Path, default=RESULTS_DIR / "bench_windows.json")
     args = parser.parse_args(argv)
@@ -377,11 +386,16 @@ def main(argv=None) -> int:
         elif kind == "scaling":
             row = run_scaling(rest[0], float(rest[1]))
         else:
-            p_break, follow = (None if v == "-" else float(v) for v in rest[2:4])
-            row = run_shift(rest[0], int(rest[1]), p_break, follow)
+            row = run_shift(rest[0], int(rest[1]), json.loads(rest[2]))
         print(json.dumps(row))
         return 0
 
+    # The LinkModel fields the shift options set (--follow-speed: the 10-min case only).
+    overrides = {
+        name: value
+        for name, value in (("p_break", args.p_break), ("keep_nats", args.keep_nats))
+        if value is not None
+    }
     payload: dict = {
         "benchmark": "bench_windows",
         "command": command("bench_windows.py", argv),
@@ -454,10 +468,11 @@ def main(argv=None) -> int:
     if "shift" in args.only:
         rows = []
         for n_passes in (1, 3):
-            p_break = "-" if args.p_break is None else args.p_break
-            follow = "-" if args.follow_speed is None else args.follow_speed
+            model = dict(overrides)
+            if args.follow_speed is not None:
+                model["follow_speed_mps"] = args.follow_speed
             case = ensure_case(args.data, "stopgo-10min")
-            row = _child("shift", case, n_passes, p_break, follow)
+            row = _child("shift", case, n_passes, json.dumps(model))
             rows.append(row)
             print(
                 f"grid shift on {row['case']} ({row['detections']} det, {row['windows']} "
@@ -469,7 +484,7 @@ def main(argv=None) -> int:
         payload["shift"] = rows
     if "shift-small" in args.only:
         payload["shift_small"] = [
-            row for seed in SMALL_SEEDS for row in small_shifts(seed, args.p_break)
+            row for seed in args.seeds for row in small_shifts(seed, overrides)
         ]
     write_json(args.output, payload)
     print(f"wrote {args.output}")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -10,6 +12,7 @@ from conftest import make_scene
 from flowtrack.costs import LinkModel
 from flowtrack.features import detection_features
 from flowtrack.flow import Rows
+from flowtrack.graph import DetectionPrior, EdgeKind, build_graph_links
 from flowtrack.layout import Layout
 from flowtrack.predictors import (
     FOLLOW_SD_S,
@@ -172,3 +175,36 @@ def test_following_faster_than_merged_readings_is_refused():
     with pytest.raises(ValueError, match="merged_min_speed_mps"):
         LinkModel(follow_speed_mps=20.0)
     assert LinkModel(follow_speed_mps=20.0, merged_min_speed_mps=20.0).follow_speed_mps == 20.0
+
+
+def test_the_successor_is_the_next_detection_of_the_track_in_time():
+    layout, f = one_lane([(1, 3.0), (0, 0.0), (0, 2.0), (2, 6.0), (1, 5.0), (3, 9.0)])
+    labels = np.array([0, 0, 1, 0, 1, -1])
+    predictor = TrackPredictor(f, layout, LinkModel(), labels)
+    np.testing.assert_array_equal(predictor.successor(np.arange(6)), [3, 0, 4, -1, -1, -1])
+    # Through a window's rows: a successor outside them is none.
+    window = Rows(predictor, np.array([1, 0, 2]))
+    np.testing.assert_array_equal(window.successor(np.arange(3)), [1, -1, -1])
+    assert Rows(DetectionPrior(f, layout, LinkModel()), np.arange(6)).successor([0]) is None
+
+
+@pytest.mark.parametrize("keep_nats", [0.5, 30.0])
+def test_links_of_the_previous_tracks_gain_keep_nats(keep_nats):
+    # A car at 15 m/s takes 2 s for its last 15 m: 15.7 nats too slow for its own costs.
+    layout, f = one_lane([(0, 0.0), (1, 1.0), (2, 2.0), (3, 4.0)])
+    labels = np.zeros(4, dtype=int)
+
+    def links(keep):
+        model = replace(LinkModel(follow_speed_mps=0.0), keep_nats=keep)
+        predictor = TrackPredictor(f, layout, model, labels, speed_mps=np.full(len(f), 15.0))
+        graph, _ = build_graph_links(None, layout, model, predictor=predictor, features=f)
+        link = graph.kind == EdgeKind.LINK
+        pairs = zip((graph.tail[link] - 3) // 2, (graph.head[link] - 2) // 2, strict=True)
+        return dict(zip(pairs, graph.cost[link], strict=True))
+
+    bare, kept = links(0.0), links(keep_nats)
+    for (a, b), cost in bare.items():
+        assert kept[(a, b)] == pytest.approx(cost - (keep_nats if b == a + 1 else 0.0))
+    # The search reaches the pruned link once the gain can lift it over the pruning bound.
+    assert (2, 3) not in bare
+    assert ((2, 3) in kept) == (keep_nats == 30.0)

@@ -209,6 +209,16 @@ class LinkModel:
         Following gains on the simulator's stop-and-go and on real NGSIM traffic and leaves
         free and dense flow as they were, but the result moves more with the window grid
         (``benchmarks/README.md``, "Following the vehicle ahead").
+    keep_nats : float
+        Score, nats, added to a link that the solution a re-weighting sweep is costed from
+        holds (two detections of one of its tracks, consecutive in time;
+        :meth:`flowtrack.predictors.TrackPredictor.successor`): a sweep then leaves the
+        previous sweep's chains only where its costs prefer another link by more than this.
+        The sweeps do not converge, and each moves near-ties with the window grid; held
+        near the previous solution they move less. Default 0.5 (a factor of 1.65); 0 turns
+        it off. Chosen ad hoc among 0.5, 1 and 2 on ``bench_accuracy``'s ``stopgo`` seeds
+        1–7 and the grid shift of ``tests/test_windows.py``'s small case on seeds 1–10
+        (``benchmarks/README.md``, "Keeping the previous sweep's links").
     v_min_mps, v_max_mps : float
         Feasible speeds, m/s (0.3–45): links implying other speeds are not considered.
     """
@@ -246,6 +256,7 @@ class LinkModel:
     p_merged: float = 0.01
     merged_min_speed_mps: float = 15.0
     follow_speed_mps: float = FOLLOW_SPEED_MPS
+    keep_nats: float = 0.5
     v_min_mps: float = 0.3
     v_max_mps: float = 45.0
 

@@ -42,6 +42,7 @@ from flowtrack.graph import (
     LinkPredictor,
     build_graph_links,
     detection_null_density,
+    successor,
     track_labels,
     track_scores,
     travel_parts,
@@ -291,6 +292,16 @@ class Rows:
 
     def signature(self, source, target, same_line):
         return self.predictor.signature(self.rows[source], self.rows[target], same_line)
+
+    def successor(self, source):
+        inner = successor(self.predictor, self.rows[source])
+        if inner is None:
+            return None
+        inverse = np.full(int(self.rows.max(initial=-1)) + 1, -1, dtype=np.int64)
+        inverse[self.rows] = np.arange(self.rows.size)
+        # A successor outside these rows is no link here.
+        known = (inner >= 0) & (inner < inverse.size)
+        return np.where(known, inverse[np.where(known, inner, 0)], -1)
 
 
 def absorb_satellites(model, features, layout, predictor, labels, scores, carried, nodes):

@@ -150,6 +150,9 @@ class LinkPredictor(Protocol):
         depend on the target either: the search for merged targets uses it.
         """
 
+    # A predictor made from a solution may also offer ``successor(source)``: see
+    # :func:`successor`.
+
 
 class DetectionPrior:
     """Predictions from the source detection alone, before any track is known.
@@ -208,6 +211,14 @@ def travel_parts(predictor: LinkPredictor, source: np.ndarray, dx_m: np.ndarray)
     if other is not None and np.any(other[2] > 0):
         raise ValueError("travel_parts: a log weight above 0 (a weight above 1)")
     return mean, var, other
+
+
+def successor(predictor: LinkPredictor, source: np.ndarray) -> np.ndarray | None:
+    """The predictor's ``successor(source)`` where it has one, else None: for a predictor made
+    from a solution (:class:`flowtrack.predictors.TrackPredictor`), the detection after each
+    source in its track (−1: none), whose link gains ``LinkModel.keep_nats``."""
+    method = getattr(predictor, "successor", None)
+    return None if method is None else method(source)
 
 
 def link_scores(
@@ -578,6 +589,9 @@ def _candidate_links(
     block_end = np.searchsorted(sensor[order], np.arange(layout.n_sensors), side="right")
     n_at = block_end - block_start
     sig_bound = _max_signature_loglik(model) - model.log_false_density
+    # A source's link to its successor gains keep_nats: its search reaches that much further.
+    keep = successor(predictor, np.arange(t_on.size)) if model.keep_nats else None
+    keep_gain = np.zeros(t_on.size) if keep is None else model.keep_nats * (keep >= 0)
 
     a, b = pairs["a"].to_numpy(), pairs["b"].to_numpy()
     miss, kind = pairs["n_missed"].to_numpy(), pairs["kind"].to_numpy()
@@ -595,7 +609,7 @@ def _candidate_links(
         mean, var, other = travel_parts(predictor, q_src, dx)
         need = (
             exit_loglik[q_src] + entry_floor - sig_bound - costs.detect_loglik(model, miss[q_pair])
-        )
+        ) - keep_gain[q_src]
         lo, hi = _mixture_window(model, dx, mean, var, other, need)
         lo = np.maximum(lo, lo_hard[q_pair])
         hi = np.minimum(hi, hi_hard[q_pair])
@@ -908,6 +922,9 @@ def build_graph_links(
     scored = ScoredLinks.concat(parts)
     src, tgt = scored.source, scored.target
     total = scored.total(model, log_null)
+    keep = successor(predictor, src) if model.keep_nats else None
+    if keep is not None:
+        total = total + model.keep_nats * (keep == tgt)
     # Exact pruning: a link no better than an exit and an entry is never optimal.
     good = np.isfinite(total) & (total > exit_[src] + entry[tgt]) & ~is_carried[tgt]
     kept = scored[good]

@@ -177,6 +177,7 @@ class TrackPredictor:
         self._log_occ_var = np.zeros(n)
         self._line_strength = np.full((n, layout.n_lines), np.nan)
         self._lane_prob = self._prior.lane_prob(np.arange(n)).copy()
+        self._successor = np.full(n, -1, dtype=np.int64)
         self.leaders = None
         if rows.size == 0:
             return
@@ -195,6 +196,8 @@ class TrackPredictor:
         # Causal running statistics along each track in time order.
         order = rows[np.lexsort((t, labels[rows]))]
         group = labels[order]
+        later = group[1:] == group[:-1]
+        self._successor[order[:-1][later]] = order[1:][later]
         # A trailing mean within each track, summed term by term so that a track's values
         # do not depend on the other tracks (as a running sum over all of them would).
         log_occ = np.log(features["occupancy_s"].to_numpy()[order])
@@ -226,6 +229,11 @@ class TrackPredictor:
         if previous is not None:
             follows |= previous._follows(np.arange(n))
         self.same_as_previous &= ~follows
+
+    def successor(self, source):
+        """The detection after each source in time in its track of ``labels`` (−1: none, or
+        the source in no track): the link ``LinkModel.keep_nats`` favours."""
+        return self._successor[source]
 
     def _follows(self, source):
         """Whether each source's arrivals are predicted from its leader's track."""
