@@ -177,14 +177,17 @@ def test_following_faster_than_merged_readings_is_refused():
     assert LinkModel(follow_speed_mps=20.0, merged_min_speed_mps=20.0).follow_speed_mps == 20.0
 
 
-def test_the_successor_is_the_next_detection_of_the_track_in_time():
-    layout, f = one_lane([(1, 3.0), (0, 0.0), (0, 2.0), (2, 6.0), (1, 5.0), (3, 9.0)])
-    labels = np.array([0, 0, 1, 0, 1, -1])
+def test_the_successor_is_the_next_detection_of_the_track_up_the_road():
+    layout, f = one_lane([(1, 3.0), (0, 0.01), (0, 2.0), (2, 6.0), (1, 5.0), (3, 9.0), (0, 0.0)])
+    # The last detection is on the cross-section's other line, just before the first line's:
+    # the chain goes from line 0 to line 1 there all the same.
+    f.loc[6, ["sensor", "line"]] = [X.size, 1]
+    labels = np.array([0, 0, 1, 0, 1, -1, 0])
     predictor = TrackPredictor(f, layout, LinkModel(), labels)
-    np.testing.assert_array_equal(predictor.successor(np.arange(6)), [3, 0, 4, -1, -1, -1])
+    np.testing.assert_array_equal(predictor.successor(np.arange(7)), [3, 6, 4, -1, -1, -1, 0])
     # Through a window's rows: a successor outside them is none.
-    window = Rows(predictor, np.array([1, 0, 2]))
-    np.testing.assert_array_equal(window.successor(np.arange(3)), [1, -1, -1])
+    window = Rows(predictor, np.array([6, 0, 1]))
+    np.testing.assert_array_equal(window.successor(np.arange(3)), [1, -1, 0])
     assert Rows(DetectionPrior(f, layout, LinkModel()), np.arange(6)).successor([0]) is None
 
 

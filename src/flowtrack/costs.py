@@ -211,7 +211,7 @@ class LinkModel:
         (``benchmarks/README.md``, "Following the vehicle ahead").
     keep_nats : float
         Score, nats, added to a link that the solution a re-weighting sweep is costed from
-        holds (two detections of one of its tracks, consecutive in time;
+        holds (two consecutive detections of one of its tracks;
         :meth:`flowtrack.predictors.TrackPredictor.successor`): a sweep then leaves the
         previous sweep's chains only where its costs prefer another link by more than this.
         The sweeps do not converge, and each moves near-ties with the window grid; held

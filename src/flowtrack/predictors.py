@@ -196,8 +196,12 @@ class TrackPredictor:
         # Causal running statistics along each track in time order.
         order = rows[np.lexsort((t, labels[rows]))]
         group = labels[order]
-        later = group[1:] == group[:-1]
-        self._successor[order[:-1][later]] = order[1:][later]
+        # A chain's links go up the road's (x, line) order, which at a cross-section whose
+        # two lines a vehicle passes at once is not their order in time.
+        x_m, line = features["x_m"].to_numpy(), features["line"].to_numpy()
+        chain = rows[np.lexsort((t, line[rows], x_m[rows], labels[rows]))]
+        later = labels[chain][1:] == labels[chain][:-1]
+        self._successor[chain[:-1][later]] = chain[1:][later]
         # A trailing mean within each track, summed term by term so that a track's values
         # do not depend on the other tracks (as a running sum over all of them would).
         log_occ = np.log(features["occupancy_s"].to_numpy()[order])
@@ -231,8 +235,9 @@ class TrackPredictor:
         self.same_as_previous &= ~follows
 
     def successor(self, source):
-        """The detection after each source in time in its track of ``labels`` (−1: none, or
-        the source in no track): the link ``LinkModel.keep_nats`` favours."""
+        """The detection after each source in its track of ``labels``, in the road's
+        ``(x, line)`` order as a chain's links go (−1: none, or the source in no track): the
+        link ``LinkModel.keep_nats`` favours."""
         return self._successor[source]
 
     def _follows(self, source):
