@@ -14,11 +14,11 @@ case ``15m``, fault seeds 1–2) when ``../shared`` holds the data. Four measure
     default, with slow vehicles predicted from their leaders' tracks (below
     ``costs.FOLLOW_SPEED_MPS``). Then once more, on the first's clock-corrected detections,
     with one pass costed from the *truth*: a :class:`flowtrack.predictors.TrackPredictor`
-    made from the truth vehicles' own
-    detections (kind ``vehicle``), so every link's source has the state that perfect earlier
-    decisions would give it; without following (its own state only), and with (its leader's
-    truth track). If the re-weighting's own tracks were what held the tracker back, these
-    passes would score far higher. IDF1 and track accuracy
+    made from the truth vehicles' own detections (kind ``vehicle``), so every link's source
+    has the state that perfect earlier decisions would give it (its links gain no
+    ``LinkModel.keep_nats``); without following (its own state only), and with (its
+    leader's truth track). If the re-weighting's own tracks were what held the tracker back,
+    these passes would score far higher. IDF1 and track accuracy
     (:func:`flowtrack.metrics.evaluate`). Then the pass without following with the travel
     times of :class:`NewellTimes`: where a source's truth vehicle has a leader, the link's
     travel time is predicted from that leader's true trajectory (see ``queue``), an upper
@@ -60,7 +60,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -149,10 +149,12 @@ def oracle_run(case: Case):
             case, features, following_flow.labels_, following_flow.satellite_
         ),
     }
-    first = solve_passes(features, case.layout, model, n_passes=1, predictor=own)
+    # The truth's own links gain nothing (LinkModel.keep_nats): the pass finds them by costs.
+    costs_only = replace(model, keep_nats=0.0)
+    first = solve_passes(features, case.layout, costs_only, n_passes=1, predictor=own)
     rows["truth-costed pass, no following"] = scores(case, features, first.labels, first.satellite)
     for name, predictor in (("following", following), ("Newell times", newell)):
-        found = solve_passes(features, case.layout, model, n_passes=1, predictor=predictor)
+        found = solve_passes(features, case.layout, costs_only, n_passes=1, predictor=predictor)
         rows[f"truth-costed pass, {name}"] = scores(case, features, found.labels, found.satellite)
     return rows, (model, features, own, following, newell, first)
 

@@ -189,6 +189,14 @@ def test_the_successor_is_the_next_detection_of_the_track_up_the_road():
     window = Rows(predictor, np.array([6, 0, 1]))
     np.testing.assert_array_equal(window.successor(np.arange(3)), [1, -1, 0])
     assert Rows(DetectionPrior(f, layout, LinkModel()), np.arange(6)).successor([0]) is None
+    # A labelling not kept names none; kept after it, its links are searched again.
+    unkept = TrackPredictor(f, layout, LinkModel(), labels, keep=False)
+    assert unkept.successor(np.arange(7)) is None
+    again = TrackPredictor(f, layout, LinkModel(), labels, previous=unkept)
+    twice = TrackPredictor(f, layout, LinkModel(), labels, previous=predictor)
+    searched = predictor.successor(np.arange(7)) >= 0
+    assert searched.any() and twice.same_as_previous[searched].any()
+    np.testing.assert_array_equal(again.same_as_previous, twice.same_as_previous & ~searched)
 
 
 @pytest.mark.parametrize("keep_nats", [0.5, 30.0])

@@ -461,8 +461,9 @@ class FlowTracker:
         self.detection_offsets_, self.clock_offsets_, self.sensor_gains_, self.features_ = cal
         n_passes, predictor = max(int(self.n_passes), 1), None
         if self.calibrate_clocks and n_passes > 1:
-            # The clock pass is the re-weighting's first: the next is costed from its tracks.
-            predictor = TrackPredictor(self.features_, layout, model, first.chain)
+            # The clock pass is the re-weighting's first: the next is costed from its tracks,
+            # though not held to its links, decided on the uncorrected times.
+            predictor = TrackPredictor(self.features_, layout, model, first.chain, keep=False)
             n_passes -= 1
         found = solve_passes(
             self.features_,

@@ -65,7 +65,10 @@ Predictions. Edge scores come from :func:`costs.link_loglik` with the prediction
 :class:`LinkPredictor`; the default :class:`DetectionPrior` predicts from the source detection
 alone (travel time at :func:`features.local_speed`, its own occupancy and strength, its side
 reading's lane distribution). A predictor built from each track's Kalman/RTS state can re-cost
-the same edges (:func:`link_scores`, :meth:`FlowGraph.with_costs`).
+the same edges (:func:`link_scores`, :meth:`FlowGraph.with_costs`). One made from a solution
+(:class:`flowtrack.predictors.TrackPredictor`) also names each source's next detection in its
+track (:func:`successor`): that link gains ``LinkModel.keep_nats``, and its source's candidate
+window reaches as much further, so the pruning stays exact.
 
 Integer costs. The network solvers need integers: ``cost_int = round(cost / 1e-3 nat) · 2¹⁶ +
 h(tail, head)`` with ``h`` a hash of the edge in ``[0, 2¹⁶)``, so ties within the 1e-3 nat

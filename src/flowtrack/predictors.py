@@ -18,6 +18,10 @@ Re-costing the time-space graph with it and solving again is the iterative re-we
 global optimiser: a constant-velocity vehicle's consecutive links are not independent, and the
 track state carries what one detection cannot (its speed before a stop, the strength it shows
 the far line of its lane).
+
+A predictor also names each source's next detection in its track (:meth:`TrackPredictor.successor`):
+the graph costed from it favours that link by ``LinkModel.keep_nats``, so that a sweep moves
+off the solution it was made from only where its costs clearly prefer another link.
 """
 
 from __future__ import annotations
@@ -114,6 +118,10 @@ class TrackPredictor:
         Whether slow tracked sources are predicted from their leaders' tracks
         (``LinkModel.follow_speed_mps``). False where ``labels`` do not hold whole tracks of every
         vehicle: a window's tracks cut at its end, or a few tracks' alternatives.
+    keep : bool
+        Whether a graph costed from it favours the links of ``labels`` (:meth:`successor`,
+        ``LinkModel.keep_nats``). False for a labelling found on other times: the clock
+        sweep's, on the sensors' own clocks, whose links the calibration may undo.
 
     Attributes
     ----------
@@ -156,8 +164,10 @@ class TrackPredictor:
         speed_mps: np.ndarray | None = None,
         previous: TrackPredictor | None = None,
         follow: bool = True,
+        keep: bool = True,
     ):
         self.model = model
+        self.keep = keep
         self.q = q
         self._prior = DetectionPrior(features, layout, model, speed_mps)
         labels = np.asarray(labels)
@@ -233,12 +243,15 @@ class TrackPredictor:
         if previous is not None:
             follows |= previous._follows(np.arange(n))
         self.same_as_previous &= ~follows
+        if previous is not None and previous.keep != keep:
+            # A kept link's search reaches further than an unkept one's.
+            self.same_as_previous &= self._successor < 0
 
     def successor(self, source):
         """The detection after each source in its track of ``labels``, in the road's
         ``(x, line)`` order as a chain's links go (−1: none, or the source in no track): the
-        link ``LinkModel.keep_nats`` favours."""
-        return self._successor[source]
+        link ``LinkModel.keep_nats`` favours; None where ``keep`` is False."""
+        return self._successor[source] if self.keep else None
 
     def _follows(self, source):
         """Whether each source's arrivals are predicted from its leader's track."""

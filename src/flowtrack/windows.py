@@ -946,16 +946,23 @@ class WindowedFlowTracker:
         self.detection_offsets_, self.clock_offsets_, self.sensor_gains_, self.features_ = cal
         base = _problem(self.features_, layout, *settings, *grid, bool(self.exchanges))
 
-        def predictor_from(chain, previous):
+        def predictor_from(chain, previous, keep=True):
             start = time.perf_counter()
             made = TrackPredictor(
-                self.features_, layout, model, chain, speed_mps=base.speed, previous=previous
+                self.features_,
+                layout,
+                model,
+                chain,
+                speed_mps=base.speed,
+                previous=previous,
+                keep=keep,
             )
             return made, time.perf_counter() - start
 
         predictor, predictor_s = None, 0.0
         if calibrate and n_passes > 1:
-            predictor, predictor_s = predictor_from(chain, None)
+            # The clock sweep decided on the uncorrected times: its links are not kept.
+            predictor, predictor_s = predictor_from(chain, None, keep=False)
         while len(sweeps) < n_sweeps:
             last = len(sweeps) == n_sweeps - 1
             p = replace(base, predictor=predictor, finish=last)
