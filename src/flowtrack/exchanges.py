@@ -34,10 +34,11 @@ every speed they raised ``stopgo``'s IDF1 from 0.8557 to 0.8639 on seeds 1–3 a
 0.9062 to 0.9109 on seeds 4–7 (seed 4 lost 0.011), left NGSIM at 15 m and 8 m within
 0.0022 a case, and raised the grid shift on ``bench_windows``' 10-min case from 0.45 % to
 0.54 %, past the issue's 0.5 %; above 5 m/s they gained nothing. Since windows look a whole
-window ahead behind queues (:func:`flowtrack.windows._window_end`), judged at every speed
-they score 0.8628 against 0.8581 on seeds 1–3 and 0.9095 against 0.9056 on seeds 4–7, and
-the 10-min case moves 0.44 % against 0.32 %, within the 0.5 %; but ``tests/test_windows.py``'s
-case moves 0.68 % against 0.44 %, past it, SUMO's signal loses 0.004 (seed 1 0.9279
+window ahead behind queues (:func:`flowtrack.windows._window_end`; the look-ahead release,
+before the sweeps kept their links), judged at every speed they scored 0.8628 against
+0.8581 on seeds 1–3 and 0.9095 against 0.9056 on seeds 4–7, and the 10-min case moved
+0.44 % against 0.32 %, within the 0.5 %; but ``tests/test_windows.py``'s case moved 0.68 %
+against 0.44 %, past it, SUMO's signal loses 0.004 (seed 1 0.9279
 against 0.9374) and NGSIM moves by −0.0017 to +0.0012 a case (ad hoc runs, not kept).
 """
 

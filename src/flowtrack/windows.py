@@ -25,6 +25,16 @@ run, once each back to back: 104.9 s against 102.9 s, commands in ``benchmarks/R
 no window reuses the links of an earlier pass, but no window builds two track predictors
 either.
 
+Keeping. A sweep costed from the previous sweep's tracks favours their links by
+``LinkModel.keep_nats`` (0.5 nats; :func:`flowtrack.graph.successor`), except the sweep
+costed from the clock sweep's, decided on the uncorrected times. Each sweep decides near-ties
+anew, and where a window's edges fall decides some of them, so without it the sweeps added
+the grid's noise up: on the test's small case over simulator seeds 1–10, moving the grid by
+half a window changed 0.47 % of the assignments on average, four seeds over 0.5 %; with
+it 0.35 %, one seed over (``bench_windows_shift_small10*.json``). Accuracy stays within the
+seeds' spread (``benchmarks/README.md``, "Keeping the previous sweep's links"). Kept from
+the clock sweep too, the links gave 0.27 % there, but ``free`` lost 0.0008 IDF1 (ad hoc).
+
 Clocks. A sensor's clock offset belongs to the sensor, not to a window: it changes only at
 the sensor's NTP polls, minutes apart; estimated per window from a minute of tracks it is
 noisy, and it moves with the grid. So the first sweep runs on the true times, from whose
@@ -106,22 +116,24 @@ once over all the data, so a detection's links are priced alike in every window 
 every grid. How much moving the grid changes is measured by
 ``benchmarks/bench_windows.py`` (the 10 min ``stopgo`` case) and held by
 ``tests/test_windows.py`` (a 5 min one): the issue's 0.5 %, with one sweep and with three,
-following or not. The sweeps do not converge: on the test's case 19 % and then 16 % of
-the detections change track from one sweep to the next (16 % and 12 % without following;
+following or not. The sweeps do not converge: on the test's case 19 % and then 15 % of
+the detections change track from one sweep to the next (16 % and 10 % without following;
 ``sweeps_``; the command is in the README), so a fourth sweep changes the result again;
-on ``stopgo`` it gains a little (IDF1 0.8624 against 0.8581, 0.9125 against 0.9056 on seeds
-4–7; 0.9960 / 0.9959 against 0.9964 / 0.9953 on ``free`` / ``dense``, variant ``flow-4pass``
-in ``bench_accuracy_passes.json`` and ``bench_accuracy_heldout_4pass.json``). Predicting
-slow vehicles from their leaders' tracks (``LinkModel.follow_speed_mps``, on by default)
-ties a queue's tracks together, so a track that differs between two grids changes its
-followers' costs in the next sweep (though on the 10-min case it now moves less): the test's
-case's shift is 0.44 % with it and 0.28 % without, the 10-min case's 0.32 % and 0.35 %
-(``bench_windows_shift.json``, ``bench_windows_shift_no_follow.json``). Small cases move
-more in general: the test's 5-min case with four other simulator seeds moves 0.25–0.47 %
-without following, 0.43–0.99 % with it (``bench_windows_shift.json``). Before windows behind
-a queue looked a whole window ahead (:func:`_window_end`) these were 0.45 % and 0.33 % on
-the 10-min case, 0.67 % and 0.32 % on the test's, 0.67–2.06 % and 0.32–1.85 % on the five
-seeds (``bench_windows.json``, ``bench_windows_shift_small.json``).
+on ``stopgo`` it gains a little (IDF1 0.8634 against 0.8602, 0.9111 against 0.9056 on
+seeds 4–7; 0.9954 / 0.9958 against 0.9964 / 0.9953 on ``free`` / ``dense``, variant
+``flow-4pass`` in ``bench_accuracy_passes.json`` and ``bench_accuracy_heldout_4pass.json``).
+Predicting slow vehicles from their leaders' tracks (``LinkModel.follow_speed_mps``, on by
+default) ties a queue's tracks together, so a track that differs between two grids changes
+its followers' costs in the next sweep: the test's case's shift is 0.26 % with it and 0.29 %
+without, the 10-min case's 0.31 % either way (``bench_windows_shift.json``,
+``bench_windows_shift_no_follow.json``). Small cases move more in general: the test's
+5-min case with four other simulator seeds moves 0.10–0.54 % without following, 0.25–1.04 %
+with it (``bench_windows_shift.json``; seeds 1–10: ``bench_windows_shift_small10.json``).
+Before the sweeps kept the previous sweep's links (*Keeping*) these were 0.44 % and 0.28 %
+on the test's case, 0.32 % on the 10-min one, 0.43–0.99 % and 0.25–0.47 % on the five seeds;
+before windows behind a queue looked a whole window ahead (:func:`_window_end`), 0.67 % and
+0.32 %, 0.45 %, 0.67–2.06 % and 0.32–1.85 % (``bench_windows.json``,
+``bench_windows_shift_small.json``).
 
 Parallel windows. With ``n_jobs = 2`` a forked worker solves the second half of the grid
 speculatively, starting with nothing carried, while this process solves the first half. The
