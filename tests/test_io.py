@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import pickle
 
 import numpy as np
 import pandas as pd
@@ -67,6 +68,19 @@ def test_sensors_valid(tmp_path, fmt):
     assert sensors["sensor_id"].tolist() == ["a", "b", "c", "d"]
     assert sensors["line"].tolist() == [0, 0, 1, 1]
     assert sensors["x_m"].dtype == float
+
+
+def test_contract_error_survives_pickling():
+    """A worker process (a pool of cases, ``n_jobs``) hands its error to the parent pickled."""
+    error = io.ContractError("detections.csv", "not a number: 'x'", row=7, column="t_on")
+    back = pickle.loads(pickle.dumps(error))
+    assert (back.file, back.message, back.row, back.column) == (
+        "detections.csv",
+        "not a number: 'x'",
+        7,
+        "t_on",
+    )
+    assert str(back) == str(error)
 
 
 @pytest.mark.parametrize("fmt", FORMATS)

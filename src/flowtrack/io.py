@@ -53,6 +53,11 @@ class ContractError(ValueError):
             where.append(f"column {column}")
         super().__init__(", ".join(w for w in where if w) + f": {message}")
 
+    def __reduce__(self):
+        # A worker process's error must reach the parent whole (pickle rebuilds an exception
+        # from its ``args``, which hold only the formatted text).
+        return type(self), (self.file, self.message, self.row, self.column)
+
 
 # --------------------------------------------------------------------------- column parsing
 
