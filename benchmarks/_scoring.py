@@ -26,6 +26,7 @@ VARIANTS = {
     "flow-no-follow": ("flow", {"model": {"follow_speed_mps": 0.0}}),
     "flow-no-gains": ("flow", {"calibrate_gains": False}),
     "flow-no-keep": ("flow", {"model": {"keep_nats": 0.0}}),
+    "flow-calibrate-once": ("flow", {"recalibrate": False}),
     "flow-break-1e-4": ("flow", {"model": {"p_break": 1e-4}}),
     "flow-break-1e-2": ("flow", {"model": {"p_break": 1e-2}}),
     "km-break-1e-3": ("km", {"model": {"p_break": 1e-3}}),
@@ -43,7 +44,9 @@ the flow with one clock offset per sensor (no moving offsets, :mod:`flowtrack.cl
 their leaders' tracks (``LinkModel.follow_speed_mps`` 0, not its 15 m/s); ``flow-no-gains``
 the flow without the sensors' strength gains calibrated (:mod:`flowtrack.gains`);
 ``flow-no-keep`` the flow whose sweeps do not favour the previous sweep's links
-(``LinkModel.keep_nats`` 0, not its 0.5);
+(``LinkModel.keep_nats`` 0, not its 0.5); ``flow-calibrate-once`` the flow whose sensors are
+calibrated from the clock sweep's tracks alone (``recalibrate=False``), not again from each
+sweep's before the next;
 ``flow-break-*`` and ``km-break-*`` a method with another break
 prior (``LinkModel.p_break``; the flow's default is 1e-3, KM's
 :data:`flowtrack.km.KM_P_BREAK`), a ``model`` dict being the :class:`LinkModel` defaults

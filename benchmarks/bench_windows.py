@@ -14,7 +14,8 @@ of ``--jobs 2`` is counted: the peak of this process plus the worker's):
   (``one-pass``, ``flowtrack solve --sweeps 1``), the defaults without tail exchanges
   (``no-exchanges``) and without following the vehicle ahead (``no-follow``) and without
   the sensors' strength gains (``no-gains``), without favouring the previous sweep's links
-  (``no-keep``), the clock sweep and one more
+  (``no-keep``), with the sensors calibrated once, from the clock sweep's tracks
+  (``calibrate-once``), the clock sweep and one more
   (``two-sweeps``); the defaults, ``two-sweeps`` and ``one-pass`` with every ``--jobs``,
   the others with one; or those of ``--variants``; and the KM
   baseline (``solve.tracker("km")``) end to end on the same case.
@@ -148,6 +149,8 @@ VARIANTS = {
     "no-gains": {"calibrate_gains": False},
     # Sweeps that do not favour the previous sweep's links (LinkModel.keep_nats 0).
     "no-keep": {"model": {"keep_nats": 0.0}},
+    # The clocks and gains estimated once, from the clock sweep (recalibrate=False).
+    "calibrate-once": {"recalibrate": False},
     # The clock sweep and one sweep costed from its tracks (flowtrack solve --sweeps 2).
     "two-sweeps": {"n_passes": 2},
 }

@@ -99,3 +99,27 @@ def test_an_offset_that_moves_is_followed_by_default(case_with_an_outlier_epoch)
     # The result's times are the corrected ones.
     shift = t - moving.features_["t_on"].to_numpy()
     np.testing.assert_allclose(shift, offsets)
+
+
+def test_badly_set_clocks_are_measured_again_from_better_tracks():
+    """Every sensor's clock off by 150 ms (s.d.): the clock sweep's tracks break wherever two
+    neighbours disagree, so its estimate is poor; the next sweep, on times corrected by it,
+    links more and measures the clocks again for the last."""
+    from flowtrack import metrics
+    from flowtrack.windows import WindowedFlowTracker
+
+    sim = two_minutes_free(clock_sd_s=0.0, clock_outlier_rate=0.0)
+    layout = Layout.from_frame(sim.sensors)
+    planted = np.random.default_rng(0).normal(0.0, 0.15, layout.n_sensors)
+    detections = sim.detections.copy()
+    at = layout.index_of(detections["sensor_id"].to_numpy())
+    detections[["t_on", "t_off"]] = detections[["t_on", "t_off"]].to_numpy() + planted[at, None]
+    idf1 = {}
+    for recalibrate in (False, True):
+        tracker = WindowedFlowTracker(recalibrate=recalibrate).fit(detections, layout)
+        idf1[recalibrate] = metrics.evaluate(
+            tracker.result_, sim.truth, sensors=sim.sensors, detections=detections
+        ).idf1
+    # 0.923 estimated once, 0.977 measured again (identity errors down by 70 %).
+    assert idf1[True] > 0.96
+    assert 1.0 - idf1[True] < 0.5 * (1.0 - idf1[False])

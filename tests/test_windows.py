@@ -453,9 +453,11 @@ def test_cli_solve_flow_is_the_windowed_tracker(case_files, tmp_path, capsys):
         (["--method", "lp", "--no-exchanges"], "--no-exchanges: only for --method flow"),
         (["--method", "km", "--no-follow"], "--no-follow: only for --method flow"),
         (["--method", "lp", "--no-gains"], "--no-gains: only for --method flow"),
+        (["--method", "km", "--calibrate-once"], "--calibrate-once: only for --method flow"),
         (["--sweeps", "0"], "--sweeps must be 1 or more"),
         (["--method", "km", "--sweeps", "2"], "--sweeps: only for --method flow"),
         (["--sweeps", "1", "--no-gains"], "--no-gains: not with --sweeps 1"),
+        (["--sweeps", "1", "--calibrate-once"], "--calibrate-once: not with --sweeps 1"),
         (["--sweeps", "1", "--clock-memory", "5", "--no-follow"], "--clock-memory, --no-follow"),
     ],
 )
@@ -486,6 +488,8 @@ def test_cli_clock_memory_reaches_the_tracker():
     assert "model" not in options()  # the default LinkModel: following on
     assert options("--no-gains")["calibrate_gains"] is False
     assert "calibrate_gains" not in options()  # the tracker's default: gains calibrated
+    assert options("--calibrate-once")["recalibrate"] is False
+    assert "recalibrate" not in options()  # the tracker's default: measured again
     assert LinkModel().follow_speed_mps == FOLLOW_SPEED_MPS > 0
     two = options("--sweeps", "2")
     assert two["n_passes"] == 2 and "calibrate_clocks" not in two  # calibrated, as by default

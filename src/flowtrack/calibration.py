@@ -3,7 +3,9 @@
 Every tracker that calibrates its sensors does it the same way: a first pass on the raw
 detections gives tracks, the tracks give each sensor's clock offset (:mod:`flowtrack.clocks`)
 and strength gain (:mod:`flowtrack.gains`), and the later passes read the features with both
-removed. :func:`calibrate` is that step, so that the trackers share it.
+removed. :func:`calibrate` is that step, so that the trackers share it. The flow trackers
+take it again from each later pass's tracks but the last (``recalibrate``), always from the
+raw features: an estimate is never stacked on another.
 """
 
 from __future__ import annotations

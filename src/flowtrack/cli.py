@@ -161,6 +161,7 @@ def _solve_options(args, n_detections: int = 0) -> dict:
         "--no-exchanges": args.no_exchanges or None,
         "--no-follow": args.no_follow or None,
         "--no-gains": args.no_gains or None,
+        "--calibrate-once": args.calibrate_once or None,
     }
     if args.method != "flow":
         given = [name for name, value in flow_only.items() if value is not None]
@@ -193,7 +194,7 @@ def _solve_options(args, n_detections: int = 0) -> dict:
     if args.sweeps == 1:
         # One sweep is costed from the bare detections: nothing to calibrate, no track to
         # follow or to exchange tails with.
-        moot = ["--clock-memory", "--no-exchanges", "--no-follow", "--no-gains"]
+        moot = ["--clock-memory", "--no-exchanges", "--no-follow", "--no-gains", "--calibrate-once"]
         given = [name for name in moot if flow_only[name] is not None]
         if given:
             raise BadInput(
@@ -211,6 +212,7 @@ def _solve_options(args, n_detections: int = 0) -> dict:
         **({"exchanges": False} if args.no_exchanges else {}),
         **({"model": LinkModel(follow_speed_mps=0.0)} if args.no_follow else {}),
         **({"calibrate_gains": False} if args.no_gains else {}),
+        **({"recalibrate": False} if args.calibrate_once else {}),
     }
 
 
@@ -498,6 +500,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="flow: do not estimate each sensor's strength gain from the first sweep's tracks "
         "(flowtrack.gains, on by default): the signatures then compare less well across "
         "sensors, which costs identity in stop-and-go queues (benchmarks/README.md)",
+    )
+    p.add_argument(
+        "--calibrate-once",
+        action="store_true",
+        help="flow: estimate the sensors' clocks and gains from the clock sweep's tracks alone, "
+        "not again from each later sweep's but the last (recalibrate, on by default): "
+        "measuring them again pays where clocks are badly set and costs a few per cent of "
+        "the time (benchmarks/README.md)",
     )
     p.add_argument(
         "--motion",

@@ -19,9 +19,11 @@ offset (:mod:`flowtrack.clocks`); the further passes run on corrected times, the
 costed from the first's tracks (with one pass, a pass on corrected times from the bare
 detections follows the clock pass). The first pass's tracks also give each sensor's strength
 gain (:mod:`flowtrack.gains`), removed from the log strengths the further passes read.
-:func:`solve_passes` is that loop on its own, for a caller that solves windows
-(:mod:`flowtrack.windows`, which solves each window once per sweep, costed from a predictor
-made from the previous sweep's tracks).
+Every further pass but the last measures both again (``recalibrate``): its tracks, decided
+on better times, link where the clock pass's broke at a badly set clock, so the next pass
+reads times corrected from them. :func:`solve_passes` is that loop on its own, for a caller
+that solves windows (:mod:`flowtrack.windows`, which solves each window once per sweep,
+costed from a predictor made from the previous sweep's tracks).
 """
 
 from __future__ import annotations
@@ -355,6 +357,11 @@ class FlowTracker:
         With ``calibrate_clocks``, also estimate every sensor's strength gain from the same
         first pass's chains (:mod:`flowtrack.gains`) and remove it from the log strengths the
         other passes read. Default True.
+    recalibrate : bool
+        With ``calibrate_clocks``, estimate the clocks (and gains) again from every pass on
+        corrected times but the last, and correct the next pass's times by that estimate:
+        tracks decided on better times measure the clocks better where they were badly set
+        (:mod:`flowtrack.calibration`). Default True.
     clock_memory : int or None
         Vehicles at a sensor over which a clock offset that moves (NTP resets) is followed
         (:func:`flowtrack.clocks.estimate_offsets` ``memory``); None: one offset per
@@ -418,11 +425,13 @@ class FlowTracker:
         clock_memory: int | None = clocks.MEMORY,
         exchanges: bool = True,
         calibrate_gains: bool = True,
+        recalibrate: bool = True,
     ):
         self.model = model
         self.solver = solver
         self.max_skip = max_skip
         self.window = window
+        self.recalibrate = recalibrate
         self.n_passes = n_passes
         self.calibrate_clocks = calibrate_clocks
         self.calibrate_gains = calibrate_gains
@@ -455,26 +464,32 @@ class FlowTracker:
             first = solve_passes(raw, layout, model, n_passes=1, finish=False, **settings)
             stages.append(first.passes)
             chain = first.chain
-        cal = calibration.calibrate(
-            raw, chain, layout.n_sensors, self.clock_memory, self.calibrate_gains
-        )
-        self.detection_offsets_, self.clock_offsets_, self.sensor_gains_, self.features_ = cal
+        self._calibrate(raw, chain, layout)
         n_passes, predictor = max(int(self.n_passes), 1), None
         if self.calibrate_clocks and n_passes > 1:
             # The clock pass is the re-weighting's first: the next is costed from its tracks,
             # though not held to its links, decided on the uncorrected times.
             predictor = TrackPredictor(self.features_, layout, model, first.chain, keep=False)
             n_passes -= 1
-        found = solve_passes(
-            self.features_,
-            layout,
-            model,
-            n_passes=n_passes,
-            exchanges=bool(self.exchanges),
-            predictor=predictor,
-            **settings,
-        )
-        stages.append(found.passes)
+        # Recalibrating splits the passes: each one's chains calibrate the next.
+        recalibrate = self.calibrate_clocks and self.recalibrate
+        calls = n_passes if recalibrate else 1
+        for call in range(calls):
+            last = call == calls - 1
+            found = solve_passes(
+                self.features_,
+                layout,
+                model,
+                n_passes=1 if recalibrate else n_passes,
+                exchanges=bool(self.exchanges),
+                predictor=predictor,
+                finish=last,
+                **settings,
+            )
+            stages.append(found.passes)
+            if not last:
+                self._calibrate(raw, found.chain, layout)
+                predictor = TrackPredictor(self.features_, layout, model, found.chain)
         self.graph_, self.solution_, self.passes_ = found.graph, found.solution, found.passes
         self.labels_, self.chain_labels_, self.satellite_ = (
             found.labels.astype(np.int32),
@@ -493,6 +508,13 @@ class FlowTracker:
         self.n_tracks_ = int(np.unique(self.labels_[self.labels_ >= 0]).size)
         self.objective_ = self.solution_.objective
         return self
+
+    def _calibrate(self, raw: pd.DataFrame, chain: np.ndarray | None, layout: Layout) -> None:
+        """Set the calibration's attributes from ``chain`` (:func:`calibration.calibrate`)."""
+        cal = calibration.calibrate(
+            raw, chain, layout.n_sensors, self.clock_memory, self.calibrate_gains
+        )
+        self.detection_offsets_, self.clock_offsets_, self.sensor_gains_, self.features_ = cal
 
     def fit_predict(self, detections: pd.DataFrame, layout: Layout | pd.DataFrame) -> np.ndarray:
         """:meth:`fit`, then return ``labels_``."""

@@ -824,6 +824,10 @@ class WindowedFlowTracker:
         With ``calibrate_clocks``, also estimate every sensor's strength gain from the same
         first sweep's chains (:mod:`flowtrack.gains`) and remove it from the log strengths
         the other sweeps read. Default True.
+    recalibrate : bool
+        With ``calibrate_clocks``, estimate the clocks (and gains) again from every sweep on
+        corrected times but the last, from all its tracks' chains, and correct the next
+        sweep's times by that estimate (see the module's *Clocks*). Default True.
     clock_memory : int or None
         Vehicles at a sensor over which a clock offset that moves (NTP resets) is followed
         (:func:`flowtrack.clocks.estimate_offsets` ``memory``); None: one offset per
@@ -872,9 +876,10 @@ class WindowedFlowTracker:
         from the previous sweep's tracks), ``changed`` (detections whose chain track differs
         from the previous sweep's, satellites counted as in no track, so the last sweep's
         satellites and tail exchanges count too; all of them for the first),
-        ``predictor_s`` (building the track predictor
-        the sweep is costed from, s; 0 for the others), ``build_s`` and ``solve_s`` (summed
-        over windows, s) and ``wall_s`` (the sweep's windows, s).
+        ``predictor_s`` (building the track predictor the sweep is costed from, and the
+        calibration it reads when that was estimated again, s; 0 for the others),
+        ``build_s`` and ``solve_s`` (summed over windows, s) and ``wall_s`` (the sweep's
+        windows, s).
     result_ : Result
         :func:`flowtrack.tracks.build_result` of the labels.
     timings_ : dict
@@ -899,10 +904,12 @@ class WindowedFlowTracker:
         n_jobs: int = 1,
         progress=None,
         calibrate_gains: bool = True,
+        recalibrate: bool = True,
     ):
         self.model = model
         self.solver = solver
         self.window_s = window_s
+        self.recalibrate = recalibrate
         self.overlap_s = overlap_s
         self.max_skip = max_skip
         self.n_passes = n_passes
@@ -952,11 +959,16 @@ class WindowedFlowTracker:
             first = replace(_problem(raw, layout, *settings, *grid, False), finish=False)
             state = self._sweep(first, "clocks", sweeps, summary, n_sweeps, None)
             chain = state.chain_labels()
-        cal = calibration.calibrate(
-            raw, chain, layout.n_sensors, self.clock_memory, self.calibrate_gains
-        )
-        self.detection_offsets_, self.clock_offsets_, self.sensor_gains_, self.features_ = cal
-        base = _problem(self.features_, layout, *settings, *grid, bool(self.exchanges))
+
+        def calibrated(chain):
+            cal = calibration.calibrate(
+                raw, chain, layout.n_sensors, self.clock_memory, self.calibrate_gains
+            )
+            self.detection_offsets_, self.clock_offsets_, self.sensor_gains_ = cal[:3]
+            self.features_ = cal.features
+            return _problem(self.features_, layout, *settings, *grid, bool(self.exchanges))
+
+        base = calibrated(chain)
 
         def predictor_from(chain, previous, keep=True):
             start = time.perf_counter()
@@ -982,7 +994,13 @@ class WindowedFlowTracker:
             state = self._sweep(p, kind, sweeps, summary, n_sweeps, chain, predictor_s)
             chain = state.chain_labels()
             if not last:
-                predictor, predictor_s = predictor_from(chain, predictor)
+                start, previous = time.perf_counter(), predictor
+                if calibrate and self.recalibrate:
+                    # The predictions read the new times: nothing is taken over.
+                    base, previous = calibrated(chain), None
+                calibration_s = time.perf_counter() - start
+                predictor, predictor_s = predictor_from(chain, previous)
+                predictor_s += calibration_s
         decided = time.perf_counter()
         self.labels_, self.satellite_ = state.labels, state.satellite
         self.n_tracks_ = int(np.unique(state.labels[state.labels >= 0]).size)
