@@ -93,6 +93,8 @@ def test_tracker_records_its_exchanges_and_keeps_a_valid_flow():
     tracker = FlowTracker().fit(detections, sensors)
     check_flow(tracker.graph_, tracker.solution_.flow)
     passes = tracker.passes_
+    # One row per pass after the clock pass, though each is solved on its own recalibration.
+    assert len(passes) == tracker.n_passes - 1
     assert "exchanges" in passes and (passes["exchanges"].iloc[:-1] == 0).all()
     graph, flow = tracker.graph_, tracker.solution_.flow
     assert tracker.objective_ == pytest.approx(float(graph.cost @ flow))

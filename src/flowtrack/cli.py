@@ -506,7 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="flow: estimate the sensors' clocks and gains from the clock sweep's tracks alone, "
         "not again from each later sweep's but the last (recalibrate, on by default): "
-        "measuring them again pays where clocks are badly set and costs a few per cent of "
+        "measuring them again pays where clocks are badly set and costs about a tenth of "
         "the time (benchmarks/README.md)",
     )
     p.add_argument(

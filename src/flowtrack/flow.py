@@ -490,7 +490,8 @@ class FlowTracker:
             if not last:
                 self._calibrate(raw, found.chain, layout)
                 predictor = TrackPredictor(self.features_, layout, model, found.chain)
-        self.graph_, self.solution_, self.passes_ = found.graph, found.solution, found.passes
+        self.graph_, self.solution_ = found.graph, found.solution
+        self.passes_ = pd.concat(stages[1:] if self.calibrate_clocks else stages, ignore_index=True)
         self.labels_, self.chain_labels_, self.satellite_ = (
             found.labels.astype(np.int32),
             found.chain.astype(np.int32),
