@@ -273,13 +273,15 @@ def test_grid_shift_changes_few_assignments_on_stopgo(
     stopgo, n_passes, follow_speed_mps, shift, to_global
 ):
     # The issue's 0.5 %: with one sweep 0.30 % here (0.24 % from one window over
-    # everything), with three without following 0.29 % (0.35 %; 1.10 % and 1.11 % when the
+    # everything), with three without following 0.27 % (0.35 %; 1.10 % and 1.11 % when the
     # passes ran inside each window, re-costed from the window's own tracks), and the
-    # default, with followers predicted from their leaders' tracks, 0.26 % (0.40 %). Before
-    # the sweeps kept the previous sweep's links (LinkModel.keep_nats) the default moved
-    # 0.44 % (0.48 %), and before windows in queues looked a whole window ahead
-    # (windows.QUEUE_SPEED_MPS) 0.67 % (0.57 %). Other seeds move more with following: one
-    # of five over 0.5 % (benchmarks/bench_windows.py --only shift-small).
+    # default, with followers predicted from their leaders' tracks, 0.28 % (0.38 %). Before
+    # the sensors were measured again from each sweep (recalibrate) the default moved
+    # 0.26 % (0.40 %), before the sweeps kept the previous sweep's links
+    # (LinkModel.keep_nats) 0.44 % (0.48 %), and before windows in queues looked a whole
+    # window ahead (windows.QUEUE_SPEED_MPS) 0.67 % (0.57 %). Other seeds move more with
+    # following: two of ten over 0.5 % (benchmarks/bench_windows.py --only shift-small
+    # --seeds 1 2 3 4 5 6 7 8 9 10).
     sensors, detections, _ = stopgo
     t = detections["t_on"].to_numpy()
     model = LinkModel(follow_speed_mps=follow_speed_mps)

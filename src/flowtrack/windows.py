@@ -58,9 +58,20 @@ against 83.6 s; of the 257 flow runs in the accuracy benchmarks' JSON files, 214
 same IDF1 as at commit 460b22f to the last digit, and the means move by at most 0.0009 at
 the default clock faults, 0.003 with 100–200 ms of clock spread.
 
+Measured again. The clock sweep's tracks break wherever two neighbours' clocks disagree by
+much, so they measure such clocks poorly: with 200 ms of clock spread too poorly to track on.
+Every sweep on corrected times but the last therefore estimates the clocks (and gains) again,
+from the raw times and its own chains, and the next sweep reads times corrected by that
+estimate (``recalibrate``; its predictor takes nothing over from the previous one, whose
+times have moved). In the factor sweep (``benchmarks/bench_sweep.py``, 3 min, two seeds) this
+took IDF1 at 200 ms of clock spread from 0.582 to 0.872 and at 100 ms from 0.986 to 0.992,
+and moved no other level by more than 0.001; on the benchmark hour it costs 5–9 s of about
+70 (the calibration, and the predictor built from nothing).
+
 Gains. A sensor's strength gain belongs to the sensor too: the first sweep's chains also give
 every sensor's gain over all the data (:func:`flowtrack.gains.estimate_gains`), removed from
-the log strengths the other sweeps read (``calibrate_gains``).
+the log strengths the other sweeps read (``calibrate_gains``), and are measured again with
+the clocks.
 
 Windows
 -------
