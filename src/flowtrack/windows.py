@@ -975,8 +975,7 @@ class WindowedFlowTracker:
             cal = calibration.calibrate(
                 raw, chain, layout.n_sensors, self.clock_memory, self.calibrate_gains
             )
-            self.detection_offsets_, self.clock_offsets_, self.sensor_gains_ = cal[:3]
-            self.features_ = cal.features
+            self.detection_offsets_, self.clock_offsets_, self.sensor_gains_, self.features_ = cal
             return _problem(self.features_, layout, *settings, *grid, bool(self.exchanges))
 
         base = calibrated(chain)
