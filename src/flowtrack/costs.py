@@ -145,9 +145,10 @@ class LinkModel:
     p_break : float
         Probability that a track starts or ends away from the road's ends and the window's
         edges (a vehicle lost for longer than the skip limit). Default 1e-3 for the flow
-        trackers. Dearer breaks score higher on ``stopgo`` (IDF1 0.869 at 1e-4, 0.860 at
-        1e-3, 0.821 at 1e-2 on ``bench_accuracy``'s cases, variants ``flow-break-1e-4`` and
-        ``flow-break-1e-2``; 0.911 against 0.906 on seeds 4–7; ``free`` and ``dense``
+        trackers. Dearer breaks score higher on ``stopgo`` (the keep release's runs: IDF1
+        0.869 at 1e-4, 0.860 at 1e-3, 0.821 at 1e-2 on ``bench_accuracy``'s cases, variants
+        ``flow-break-1e-4`` and ``flow-break-1e-2``; 0.911 against 0.906 on seeds 4–7, 0.909
+        against 0.905 with the sensors measured again; ``free`` and ``dense``
         alike at 1e-4, 0.995 and 0.991 at 1e-2) but tie the windows' decisions together: at
         1e-4 moving the grid by half a window changed 0.58 % of the assignments on
         ``bench_windows``' 10-min ``stopgo`` case against 0.45 %, 0.44 % against 0.16 % with
@@ -155,7 +156,7 @@ class LinkModel:
         (:func:`flowtrack.windows._window_end`); with it and the sweeps keeping their links
         (``keep_nats``), 0.37 % against 0.31 % and 0.18 % against 0.08 %
         (``bench_windows_shift_break.json`` against ``bench_windows_shift.json``), but
-        ``tests/test_windows.py``'s case then moves 0.65 % against 0.26 %, past the 0.5 %
+        ``tests/test_windows.py``'s case then moved 0.65 % against 0.26 %, past the 0.5 %
         it holds (``bench_windows_shift_small_break.json``; with one sweep 0.54 % at commit
         0dc874e). The KM baseline prices breaks at its own best,
         :data:`flowtrack.km.KM_P_BREAK`.

@@ -208,8 +208,8 @@ class TrackPredictor:
         group = labels[order]
         # A chain's links go up the road's (x, line) order, which at a cross-section whose
         # two lines a vehicle passes at once is not their order in time.
-        x_m, line = features["x_m"].to_numpy(), features["line"].to_numpy()
-        chain = rows[np.lexsort((t, line[rows], x_m[rows], labels[rows]))]
+        x_m, self._line = features["x_m"].to_numpy(), features["line"].to_numpy()
+        chain = rows[np.lexsort((t, self._line[rows], x_m[rows], labels[rows]))]
         later = labels[chain][1:] == labels[chain][:-1]
         self._successor[chain[:-1][later]] = chain[1:][later]
         # A trailing mean within each track, summed term by term so that a track's values
@@ -223,7 +223,7 @@ class TrackPredictor:
         self._log_occ[order] = total / count
         # The mean of the last few readings: their quantisation noise averages out.
         self._log_occ_var[order] = self._prior.signature(order, order, order >= 0)[1] / count
-        line = features["line"].to_numpy()[order]
+        line = self._line[order]
         strength = features["log_strength"].to_numpy()[order]
         for j in range(layout.n_lines):
             on_line = pd.Series(np.where(line == j, strength, np.nan))
@@ -235,7 +235,6 @@ class TrackPredictor:
             self._lane_prob[rows] = (prob / prob.sum(axis=1, keepdims=True))[rows]
             if previous is not None:
                 self._lane_prob[same] = previous._lane_prob[same]
-        self._line = features["line"].to_numpy()
         if follow and model.follow_speed_mps > 0:
             self.leaders = LeaderPaths(features, labels, self._lane_prob.argmax(axis=1))
         # A follower's prediction is its leader's track's: unchanged only if that is too.

@@ -31,7 +31,8 @@ costed from the clock sweep's, decided on the uncorrected times. Each sweep deci
 anew, and where a window's edges fall decides some of them, so without it the sweeps added
 the grid's noise up: on the test's small case over simulator seeds 1–10, moving the grid by
 half a window changed 0.47 % of the assignments on average, four seeds over 0.5 %; with
-it 0.35 %, one seed over (``bench_windows_shift_small10*.json``). Accuracy stays within the
+it 0.35 %, one seed over (the keep release's runs; with the sensors measured again, below,
+0.37 %, two over: ``bench_windows_shift_small10.json``). Accuracy stays within the
 seeds' spread (``benchmarks/README.md``, "Keeping the previous sweep's links"). Kept from
 the clock sweep too, the links gave 0.27 % there, but ``free`` lost 0.0008 IDF1 (ad hoc).
 
@@ -130,17 +131,20 @@ every grid. How much moving the grid changes is measured by
 following or not. The sweeps do not converge: on the test's case 19 % and then 15 % of
 the detections change track from one sweep to the next (16 % and 10 % without following;
 ``sweeps_``; the command is in the README), so a fourth sweep changes the result again;
-on ``stopgo`` it gains a little (IDF1 0.8634 against 0.8602, 0.9111 against 0.9056 on
-seeds 4–7; 0.9954 / 0.9958 against 0.9964 / 0.9953 on ``free`` / ``dense``, variant
-``flow-4pass`` in ``bench_accuracy_passes.json`` and ``bench_accuracy_heldout_4pass.json``).
+in the keep release's runs it gained a little on ``stopgo`` (IDF1 0.8634 against 0.8602,
+0.9111 against 0.9056 on seeds 4–7; 0.9954 / 0.9958 against 0.9964 / 0.9953 on ``free`` /
+``dense``, variant ``flow-4pass`` in ``bench_accuracy_passes.json`` and
+``bench_accuracy_heldout_4pass.json``).
 Predicting slow vehicles from their leaders' tracks (``LinkModel.follow_speed_mps``, on by
 default) ties a queue's tracks together, so a track that differs between two grids changes
-its followers' costs in the next sweep: the test's case's shift is 0.26 % with it and 0.29 %
-without, the 10-min case's 0.31 % either way (``bench_windows_shift.json``,
-``bench_windows_shift_no_follow.json``). Small cases move more in general: the test's
-5-min case with four other simulator seeds moves 0.10–0.54 % without following, 0.25–1.04 %
-with it (``bench_windows_shift.json``; seeds 1–10: ``bench_windows_shift_small10.json``).
-Before the sweeps kept the previous sweep's links (*Keeping*) these were 0.44 % and 0.28 %
+its followers' costs in the next sweep: the test's case's shift is 0.28 % with it and 0.27 %
+without, the 10-min case's 0.38 % with it (``bench_windows_shift.json``; 0.31 % either way
+in the keep release, ``bench_windows_shift_no_follow.json``). Small cases move more in
+general: the test's 5-min case with four other simulator seeds moves 0.16–0.69 % without
+following, 0.27–1.07 % with it (``bench_windows_shift.json``; seeds 1–10:
+``bench_windows_shift_small10.json``); in the keep release 0.26 % and 0.29 % on the test's
+case, 0.10–0.54 % and 0.25–1.04 % on the others. Before the sweeps kept the previous
+sweep's links (*Keeping*) these were 0.44 % and 0.28 %
 on the test's case, 0.32 % on the 10-min one, 0.43–0.99 % and 0.25–0.47 % on the five seeds;
 before windows behind a queue looked a whole window ahead (:func:`_window_end`), 0.67 % and
 0.32 %, 0.45 %, 0.67–2.06 % and 0.32–1.85 % (``bench_windows.json``,
