@@ -1,6 +1,7 @@
 """Per-sensor clock offsets estimated from tracks (flowtrack.clocks)."""
 
 import numpy as np
+import pandas as pd
 import pytest
 from conftest import two_minutes_free
 
@@ -45,6 +46,22 @@ def test_no_tracks_no_offsets(case_with_a_bad_clock):
     )
     assert not offsets.any()
     assert not tracker.clock_offsets_.any()
+
+
+@pytest.mark.parametrize("memory", [1, 2, 5, 20, 21])
+def test_the_running_median_is_pandas_centred_rolling_median(memory):
+    # Runs shorter than the window, of one value, and ties, as a sensor's residuals come.
+    rng = np.random.default_rng(memory)
+    by = np.repeat(np.arange(7), [1, 3, 40, 2, 25, 60, 9])
+    values = np.round(rng.normal(0.0, 0.05, by.size) / 0.0066) * 0.0066
+    expected = (
+        pd.Series(values)
+        .groupby(by)
+        .rolling(memory, center=True, min_periods=1)
+        .median()
+        .to_numpy()
+    )
+    np.testing.assert_array_equal(clocks._running_median(values, by, memory), expected)
 
 
 def test_km_calibrates_its_clocks_only_when_asked(case_with_a_bad_clock):
