@@ -60,6 +60,7 @@ minimise the negated sum (costs are ``-loglik``).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
@@ -358,7 +359,9 @@ def time_loglik(
         sb2 = model.sigma_log_travel_broad**2
         part = np.log(model.p_travel_broad) + _log_normal_pdf(ratio2 / sb2, sb2) - log_dt
         terms.append(np.where(hop, part, -np.inf))
-    return np.logaddexp.reduce(np.broadcast_arrays(*terms), axis=0)
+    # Pairwise in order: what ``logaddexp.reduce`` over the stacked terms computes, without
+    # stacking them.
+    return functools.reduce(np.logaddexp, terms)
 
 
 def _mixed_time(model, time, dt_s, alternative, n_timing, dx_m):
