@@ -52,10 +52,13 @@ def split_candidates(model: LinkModel, features: pd.DataFrame) -> pd.DataFrame:
     side = features["side"].to_numpy()
     # One group per sensor and side reading (−1, 0, +1).
     by_side = sensor.astype(np.int64) * 3 + side + 1
-    a, b = np.concatenate([_consecutive(sensor, t_on), _consecutive(by_side, t_on)], axis=1)
-    # One key per pair: a 1-D unique sorts plain integers, ``unique(axis=1)`` sorts records.
-    key = np.unique(a.astype(np.int64) * len(features) + b)
-    a, b = np.divmod(key, len(features))
+    after = np.stack([_next_in_group(sensor, t_on), _next_in_group(by_side, t_on)], axis=1)
+    # Each detection's two candidates once, the lower first (−1: none): read row by row,
+    # the pairs come by host, then satellite, without a sort.
+    after.sort(axis=1)
+    after[after[:, 0] == after[:, 1], 0] = -1
+    some = after.ravel() >= 0
+    a, b = np.repeat(np.arange(len(features)), 2)[some], after.ravel()[some]
     gap = t_on[b] - features["t_off"].to_numpy(dtype=float)[a]
     slack = _slack_s(model)
     ok = (gap >= -slack) & (gap <= MAX_SPLIT_GAP_S)
@@ -75,12 +78,14 @@ def _slack_s(model: LinkModel) -> float:
     return 4.0 * np.sqrt(2.0) * model.sigma_time_s
 
 
-def _consecutive(group: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Rows ``(a, b)`` (2, m) where ``b`` is the next row after ``a`` in time in its group."""
+def _next_in_group(group: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Each row's next row after it in time in its ``group`` (−1: none)."""
     order = np.lexsort((np.arange(t.size), t, group))
     a, b = order[:-1], order[1:]
     same = group[a] == group[b]
-    return np.stack([a[same], b[same]])
+    out = np.full(t.size, -1, dtype=np.int64)
+    out[a[same]] = b[same]
+    return out
 
 
 def split_occupancy(model: LinkModel, features: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
