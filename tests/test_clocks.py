@@ -64,6 +64,21 @@ def test_the_running_median_is_pandas_centred_rolling_median(memory):
     np.testing.assert_array_equal(clocks._running_median(values, by, memory), expected)
 
 
+def test_the_interpolation_follows_the_times_at_a_tied_position():
+    # One track: two detections at x = 10 m (two sensors at one position). The detection at
+    # 20 m is interpolated from the later of the two, whichever it is in these times: the
+    # neighbours are found once, the ties ordered by each iteration's times.
+    features = pd.DataFrame({"sensor": [0, 1, 2, 3, 4], "x_m": [0.0, 10.0, 10.0, 20.0, 30.0]})
+    near = clocks._neighbours(features, np.zeros(5, dtype=np.int64))
+    sensor = features["sensor"].to_numpy()
+    for t_tied in ([1.0, 1.2], [1.2, 1.0]):
+        t = np.array([0.0, *t_tied, 2.2, 3.0])
+        res = clocks._residuals(near, sensor, t).set_index("row")
+        later = 1.2
+        assert res.loc[3, "residual"] == pytest.approx(2.2 - (later + 0.5 * (3.0 - later)))
+        assert res.loc[3, "speed_mps"] == pytest.approx(20.0 / (3.0 - later))
+
+
 def test_km_calibrates_its_clocks_only_when_asked(case_with_a_bad_clock):
     from flowtrack.km import KMTracker
 
