@@ -81,8 +81,8 @@ class _Neighbours(NamedTuple):
     order: np.ndarray
     """The tracked detections' rows by track, then position."""
     ties: np.ndarray
-    """Positions in ``order`` of detections sharing a track and position with another,
-    which the times order (ascending)."""
+    """Positions in ``order`` (ascending) of the detections that share a track and a
+    position with another: each iteration's times order them."""
     tie_run: np.ndarray
     """Each tie's group: ties of one group share a track and position."""
     at: np.ndarray
