@@ -128,3 +128,22 @@ def test_a_lone_vehicle_keeps_its_split_part():
     tracker = FlowTracker(calibrate_clocks=False).fit(detections, sensors)
     assert (tracker.labels_ == 0).all()
     assert tracker.satellite_.sum() == 1
+
+
+def test_split_candidates_come_once_by_host_then_satellite():
+    # At sensor 0: A, then C on the other side, then B on A's side. A's next detection at the
+    # sensor is C, its next on its side B; without C, B is both, and still one pair.
+    features = pd.DataFrame(
+        {
+            "sensor": [0, 0, 0, 1],
+            "t_on": [0.0, 0.6, 0.55, 0.0],
+            "t_off": [0.5, 1.0, 0.9, 0.5],
+            "side": [1, 1, -1, 1],
+            "log_strength": [5.0, 5.0, 5.0, 5.0],
+        }
+    )
+    pairs = satellites.split_candidates(LinkModel(), features)
+    assert list(zip(pairs["host"], pairs["satellite"], strict=True)) == [(0, 1), (0, 2)]
+    without_c = features.drop(index=2).reset_index(drop=True)
+    pairs = satellites.split_candidates(LinkModel(), without_c)
+    assert list(zip(pairs["host"], pairs["satellite"], strict=True)) == [(0, 1)]
