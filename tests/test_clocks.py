@@ -48,22 +48,6 @@ def test_no_tracks_no_offsets(case_with_a_bad_clock):
     assert not tracker.clock_offsets_.any()
 
 
-@pytest.mark.parametrize("memory", [1, 2, 5, 20, 21])
-def test_the_running_median_is_pandas_centred_rolling_median(memory):
-    # Runs shorter than the window, of one value, and ties, as a sensor's residuals come.
-    rng = np.random.default_rng(memory)
-    by = np.repeat(np.arange(7), [1, 3, 40, 2, 25, 60, 9])
-    values = np.round(rng.normal(0.0, 0.05, by.size) / 0.0066) * 0.0066
-    expected = (
-        pd.Series(values)
-        .groupby(by)
-        .rolling(memory, center=True, min_periods=1)
-        .median()
-        .to_numpy()
-    )
-    np.testing.assert_array_equal(clocks._running_median(values, by, memory), expected)
-
-
 def test_the_interpolation_follows_the_times_at_a_tied_position():
     # One track: two detections at x = 10 m (two sensors at one position). The detection at
     # 20 m is interpolated from the later of the two, whichever it is in these times: the

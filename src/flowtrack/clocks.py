@@ -29,11 +29,10 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import bottleneck
 import numpy as np
 import pandas as pd
 
-from flowtrack._arrays import searchsorted_unordered
+from flowtrack._arrays import running_median, searchsorted_unordered
 
 MIN_VEHICLES = 10
 """Tracks that must have passed a sensor before its offset is estimated."""
@@ -249,10 +248,8 @@ def _drift(
     residual = res["residual"].to_numpy()[order] + drift[rows]
     by = sensor[rows]
     median = pd.Series(residual).groupby(by).median()
-    local = _running_median(residual, by, memory)
-    spread = np.maximum(
-        1.4826 * _running_median(np.abs(residual - local), by, memory), MIN_SPREAD_S
-    )
+    local = running_median(residual, by, memory)
+    spread = np.maximum(1.4826 * running_median(np.abs(residual - local), by, memory), MIN_SPREAD_S)
     # The standard error of a median of m normal values is about 1.25 σ / √m.
     error = 1.25 * spread / np.sqrt(memory)
     departure = local - median.reindex(by).to_numpy()
@@ -269,20 +266,6 @@ def _drift(
     before = np.clip(after - 1, 0, key.size - 1)
     nearest = np.where(np.abs(key[after] - query) < np.abs(key[before] - query), after, before)
     return np.where(by[nearest] == sensor, departure[nearest], 0.0)
-
-
-def _running_median(values: np.ndarray, by: np.ndarray, memory: int) -> np.ndarray:
-    """Centred running median over ``memory`` values (fewer at the ends) within each run of
-    equal ``by``: a pandas groupby-rolling median's values, ``center=True, min_periods=1``."""
-    # One pass over every run laid out ``memory`` NaNs apart, so that no window spans two
-    # (NaNs do not count), without a groupby's overhead per run. bottleneck's window trails
-    # its index: a centred window ends half a window later, which the NaNs after the last
-    # run hold. 4-5x faster than pandas' rolling median, value for value the same.
-    run = np.cumsum(np.r_[True, by[1:] != by[:-1]]) - 1
-    at = np.arange(by.size) + memory * run
-    laid = np.full(by.size + memory * (int(run[-1]) + 1), np.nan)
-    laid[at] = values
-    return bottleneck.move_median(laid, memory, min_count=1)[at + (memory - 1) // 2]
 
 
 def sensor_offsets(features: pd.DataFrame, offsets: np.ndarray, n_sensors: int) -> np.ndarray:

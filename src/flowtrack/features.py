@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from flowtrack._arrays import running_median
 from flowtrack.layout import Layout
 
 EFFECTIVE_LENGTH_M = 6.5
@@ -110,19 +111,12 @@ def local_speed(
     order = np.lexsort(
         (features["t_on"].to_numpy(), features["lane"].to_numpy(), features["sensor"].to_numpy())
     )
-    speeds = pd.Series(features["occupancy_speed_mps"].to_numpy()[order])
+    speeds = features["occupancy_speed_mps"].to_numpy(dtype=float)[order]
     group = (
         features["sensor"].to_numpy()[order].astype(np.int64) * 64
         + features["lane"].to_numpy()[order]
     )
-    median = (
-        speeds.groupby(group, sort=False)
-        .rolling(neighbours, center=True, min_periods=1)
-        .median()
-        .reset_index(level=0, drop=True)
-        .sort_index()
-        .to_numpy()
-    )
+    median = running_median(speeds, group, neighbours)
     out = np.empty_like(median)
     out[order] = median
     return np.clip(out, v_min_mps, v_max_mps)
