@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -393,6 +394,28 @@ def test_a_failed_worker_leaves_its_windows_to_this_process(monkeypatch, failure
     )
     done = [d for d, _ in seen]
     assert done == sorted(done) and seen[-1][0] == seen[-1][1]
+
+
+_SPECULATE = windows._speculate
+
+
+def _slow(first):
+    time.sleep(3.0)  # a worker slower than this process's whole grid
+    return _SPECULATE(first)
+
+
+def test_this_process_goes_on_while_the_worker_is_slow(monkeypatch):
+    """While the worker runs, this process solves the next windows in order; whatever it
+    has solved when the worker ends, the result is the sequential one."""
+    sensors, detections, _ = make_scene(3, n_vehicles=60, n_false=15)
+    kw = {"window_s": 6.0, "overlap_s": 2.0}
+    one = WindowedFlowTracker(**kw).fit(detections, sensors)
+    monkeypatch.setattr(windows, "_speculate", _slow)
+    two = WindowedFlowTracker(n_jobs=2, **kw).fit(detections, sensors)
+    assert np.array_equal(one.labels_, two.labels_)
+    assert np.array_equal(one.satellite_, two.satellite_)
+    # It solved every window itself before the worker was done.
+    assert two.windows_["process"].sum() == 0
 
 
 @pytest.mark.parametrize("n_passes, follow_speed_mps", [(1, 0.0), (2, 15.0)])

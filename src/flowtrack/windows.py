@@ -158,16 +158,19 @@ second half is then solved again in order from the true state until the *open st
 heads, their recent chains, the detections left open, and the partition of the chain
 detections decided within the satellites' reach — equals the worker's at the same commit
 time; from there on every later window's input, hence its decision, is the same, and the
-worker's labels are taken over with their identities mapped. Every sweep is run so; the
-worker inherits the sweep's track predictor with the problem. The result is identical to the
-sequential run's (tested). Where the worker fails (a fork refused, the worker killed or
-raising), a ``RuntimeWarning`` says so, this process solves its half and the later sweeps
-run in one process (tested). That covers a worker's failure, not everything two processes
-risk: they need about twice the memory (summed peaks 1.8 GiB on the benchmark hour against
-0.94 GiB), the out-of-memory killer may end this process instead, and a worker that hangs
-is waited for. ``flowtrack solve`` runs two jobs where :func:`available_jobs` finds two
-CPUs and the memory for them; on the benchmark hour they take 0.6–0.7 of one job's time
-(``benchmarks/README.md``).
+worker's labels are taken over with their identities mapped. This process starts that repair
+while the worker still runs, and the worker's half is :data:`REPAIR_WINDOWS` windows longer,
+so that both finish together (on the benchmark hour this process then solved 47 of the last
+sweep's 90 windows, against 49 when it repaired only after the worker). Every sweep is run
+so; the worker inherits the sweep's track predictor with the problem. The result is
+identical to the sequential run's (tested). Where the worker fails (a fork refused, the
+worker killed or raising), a ``RuntimeWarning`` says so, this process solves its half and
+the later sweeps run in one process (tested). That covers a worker's failure, not everything
+two processes risk: they need about twice the memory (summed peaks 1.8 GiB on the benchmark
+hour against 0.94 GiB), the out-of-memory killer may end this process instead, and a worker
+that hangs is waited for. ``flowtrack solve`` runs two jobs where :func:`available_jobs`
+finds two CPUs and the memory for them; on the benchmark hour they take 0.6–0.7 of one job's
+time (``benchmarks/README.md``).
 """
 
 from __future__ import annotations
@@ -696,6 +699,11 @@ def _run_windows(p: _Problem, state: _State, ks, progress=None, snapshots=None) 
     return records
 
 
+REPAIR_WINDOWS = 2
+"""Windows the repair of a worker's half usually takes before the two processes' states
+meet (two in each sweep of the benchmark hour): the worker is given that many more, so
+that both finish together."""
+
 _SHARED: dict = {}
 """The problem, inherited by a forked worker instead of being pickled to it."""
 
@@ -717,7 +725,8 @@ def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict], int]:
 
     With two jobs a forked worker solves the second half of the grid speculatively while
     this process solves the first; the second half is then repaired in order until its open
-    state meets the worker's (see the module docstring).
+    state meets the worker's (see the module docstring). The repair starts while the worker
+    still runs, so the worker takes :data:`REPAIR_WINDOWS` more windows than this process.
     """
     if n_jobs not in (1, 2):
         raise ValueError(f"n_jobs must be 1 or 2, got {n_jobs}")
@@ -725,8 +734,7 @@ def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict], int]:
     state = _initial_state(p, 0)
     if n_jobs == 1 or total < 4 or "fork" not in mp.get_all_start_methods():
         return state, _run_windows(p, state, range(total), progress), n_jobs
-    # The repair runs while the worker still finishes: give this process a little more.
-    half = min(total // 2 + 2, total - 1)
+    half = max((total - REPAIR_WINDOWS) // 2, 1)
     _SHARED["problem"] = p
     speculated = failure = None
     try:
@@ -739,6 +747,11 @@ def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict], int]:
             except Exception as exc:
                 future, failure = None, exc
             records = _run_windows(p, state, range(half), progress)
+            done = half
+            # The repair solves the next windows in order anyway: it starts while it waits.
+            while future is not None and not future.done() and done < total:
+                records += _run_windows(p, state, [done], progress)
+                done += 1
             if future is not None:
                 try:
                     speculated = future.result()
@@ -753,13 +766,14 @@ def _run(p: _Problem, n_jobs: int, progress) -> tuple[_State, list[dict], int]:
             RuntimeWarning,
             stacklevel=2,
         )
-        records += _run_windows(p, state, range(half, total), progress)
+        records += _run_windows(p, state, range(done, total), progress)
         return state, records, 1
     labels, satellite, when, next_id, snapshots, spec = speculated
-    for k in range(half, total):
-        records.append(_solve_window(p, state, k))
-        if progress is not None:
-            progress(k + 1, total)
+    # Where the states meet once, they meet at every later window: the first comparison
+    # is at the last window solved while waiting.
+    for k in range(max(done - 1, half), total):
+        if k >= done:
+            records += _run_windows(p, state, [k], progress)
         ours, theirs = state.open_state(p, float(p.grid["commit"].iloc[k])), snapshots[k - half]
         same = all(np.array_equal(a, b) for a, b in zip(ours[:5], theirs[:5], strict=True))
         # From here on the worker saw what this process would see: take its decisions.
