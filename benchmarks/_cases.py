@@ -5,6 +5,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
+
 CACHE = Path(os.environ.get("FLOWTRACK_BENCH_CACHE", "/tmp/flowtrack-bench"))
 """Where generated cases are kept (never in the repository); ``$FLOWTRACK_BENCH_CACHE``."""
 
@@ -39,3 +42,12 @@ def paper_case(scenario: str, seed: int, duration_s: float, cache: Path = CACHE)
     name = f"{scenario}-{duration_s:g}s-seed{seed}-paper"
     settings = {"scenario": scenario, "duration_s": duration_s, "seed": seed, **PAPER_ROAD}
     return simulated_case(name, cache, **settings)
+
+
+def truth_labels(detections: pd.DataFrame, truth_detections: pd.DataFrame):
+    """Each detection's truth vehicle (``vehicle_id``, object array) and truth label: the
+    vehicle's number for detections of kind ``vehicle``, −1 for every other (false, split
+    parts, merged and far-lane readings), as a tracker's chains would hold them."""
+    kind = detections[["det_id"]].merge(truth_detections, on="det_id", how="left")
+    codes = pd.factorize(kind["vehicle_id"])[0]
+    return kind["vehicle_id"].to_numpy(), np.where(kind["kind"].to_numpy() == "vehicle", codes, -1)

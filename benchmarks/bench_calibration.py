@@ -7,9 +7,10 @@ Run from the repository root (one benchmark at a time, niced: the machine is sha
     PYTHONPATH=src nice python benchmarks/bench_calibration.py
 
 The hour is ``bench_windows.py``'s ``paper-1h`` (simulated once into ``--data``). The tracks
-the estimate reads are the truth's vehicles, so that the input needs no tracking run and is
-the same for every library: the trackers' own chains are about as many (a first sweep links
-nearly every detection of this free-flow hour). Each repeat times the clock offsets
+the estimate reads are the truth's vehicles (their detections of kind ``vehicle``, as a
+tracker's chains hold them without satellites), so that the input needs no tracking run
+and is the same for every library: a first sweep links nearly every such detection of this
+free-flow hour. Each repeat times the clock offsets
 (:func:`flowtrack.clocks.estimate_offsets`), the gains
 (:func:`flowtrack.gains.estimate_gains`) and the whole estimate with the corrected features.
 Another library's times come from the same script with that library first on
@@ -25,22 +26,10 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import pandas as pd
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _cases import truth_labels
 from _results import RESULTS_DIR, command, machine, write_json
 from bench_windows import ensure_case
-
-
-def truth_labels(folder: Path, detections: pd.DataFrame) -> np.ndarray:
-    """Each detection's true vehicle as an integer (−1: a false detection)."""
-    truth = pd.read_csv(folder / "truth_detections.csv").set_index("det_id")
-    vehicle = truth["vehicle_id"].reindex(detections["det_id"].astype(str)).to_numpy()
-    real = pd.notna(vehicle)
-    labels = np.full(len(detections), -1, dtype=np.int64)
-    labels[real] = pd.factorize(vehicle[real])[0]
-    return labels
 
 
 def main(argv=None) -> None:
@@ -61,7 +50,8 @@ def main(argv=None) -> None:
     detections = io.read_detections(folder / "detections.csv", sensors)
     layout = Layout.from_frame(sensors)
     features = detection_features(detections, layout).reset_index(drop=True)
-    labels = truth_labels(folder, detections)
+    truth = io.read_truth(folder, detections["det_id"].to_numpy())
+    labels = truth_labels(detections, truth.detections)[1]
     n = layout.n_sensors
     rows = []
     for repeat in range(args.repeat):

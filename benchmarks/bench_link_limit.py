@@ -65,7 +65,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from _cases import PAPER_ROAD, paper_case
+from _cases import PAPER_ROAD, paper_case, truth_labels
 from _results import RESULTS_DIR, command, machine, write_json
 from bench_ngsim import NGSIM_FILE, ngsim_case
 
@@ -108,11 +108,9 @@ def load(folder: Path) -> Case:
     sensors = io.read_sensors(folder / "sensors.csv")
     detections = io.read_detections(folder / "detections.csv", sensors)
     truth = io.read_truth(folder)
-    kind = detections[["det_id"]].merge(truth.detections, on="det_id", how="left")
-    codes = pd.factorize(kind["vehicle_id"])[0]
-    labels = np.where(kind["kind"].to_numpy() == "vehicle", codes, -1)
+    names, labels = truth_labels(detections, truth.detections)
     layout = Layout.from_frame(sensors)
-    return Case(sensors, detections, truth, layout, kind["vehicle_id"].to_numpy(), labels)
+    return Case(sensors, detections, truth, layout, names, labels)
 
 
 def scores(case: Case, features, labels, satellite) -> dict:

@@ -68,7 +68,7 @@ times have moved). In the factor sweep (``benchmarks/bench_sweep.py``, 3 min, tw
 took IDF1 at 200 ms of clock spread from 0.582 to 0.872 and at 100 ms from 0.986 to 0.992,
 and moved no other level by more than 0.001; on the benchmark hour it cost 5–9 s of about
 70 in the recalibration release's run (the calibration, and the predictor built from
-nothing), and the estimate has since become twice as fast (2.2–2.4 s against 4.5–5.0 s,
+nothing), and the estimate has since become twice as fast (2.0–2.3 s against 4.0–4.6 s,
 ``benchmarks/bench_calibration.py``).
 
 Gains. A sensor's strength gain belongs to the sensor too: the first sweep's chains also give
