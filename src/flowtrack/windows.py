@@ -160,8 +160,8 @@ detections decided within the satellites' reach — equals the worker's at the s
 time; from there on every later window's input, hence its decision, is the same, and the
 worker's labels are taken over with their identities mapped. This process starts that repair
 while the worker still runs, and the worker's half is :data:`REPAIR_WINDOWS` windows longer,
-so that both finish together (on the benchmark hour this process then solved 47 of the last
-sweep's 90 windows, against 49 when it repaired only after the worker). Every sweep is run
+so that both finish together (on the benchmark hour this process then solved 47–48 of the
+last sweep's 90 windows, against 49 when it repaired only after the worker). Every sweep is run
 so; the worker inherits the sweep's track predictor with the problem. The result is
 identical to the sequential run's (tested). Where the worker fails (a fork refused, the
 worker killed or raising), a ``RuntimeWarning`` says so, this process solves its half and
